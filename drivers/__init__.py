@@ -1,0 +1,39 @@
+"""Plant backends, found by name through one registry.
+
+The loop never imports a backend; the CLI asks :func:`create_plant` for one by name, and only then
+is its module imported, so heavy optional dependencies (cflib, zenoh) load only when chosen.
+
+Example::
+
+    from drivers import create_plant
+    plant = create_plant("sim", mission)
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+from flightlab.clock import Clock
+from flightlab.errors import ConfigError
+from flightlab.mission import Mission
+from flightlab.plant import Plant
+
+#: Backend name -> "module:factory". The factory is called as factory(mission, clock, **options).
+BACKENDS: dict[str, str] = {
+    "sim": "drivers.sim:SimPlant",
+}
+
+
+def backend_names() -> list[str]:
+    """Names of the registered backends."""
+    return sorted(BACKENDS)
+
+
+def create_plant(name: str, mission: Mission, clock: Clock | None = None, **options: Any) -> Plant:
+    """Create the plant backend ``name`` for ``mission`` (no I/O happens until ``connect()``)."""
+    if name not in BACKENDS:
+        raise ConfigError("--backend", f"unknown backend {name!r}; known: {', '.join(BACKENDS)}")
+    module_name, _, attr = BACKENDS[name].partition(":")
+    factory = getattr(importlib.import_module(module_name), attr)
+    return factory.from_mission(mission, clock=clock, **options)

@@ -1,0 +1,217 @@
+"""The ``flightlab`` command line.
+
+``flightlab fly MISSION --backend sim`` flies a mission and writes a run directory;
+``flightlab check MISSION`` validates a mission and prints it fully resolved.
+
+Exit codes (see :mod:`flightlab.errors`): 0 completed, 1 internal error, 2 bad input,
+3 completed with safety violations, 4 aborted (vehicles brought to a safe state),
+130 interrupted by the operator.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import json
+import os
+import sys
+import traceback
+from collections.abc import Sequence
+from pathlib import Path
+
+from flightlab import errors
+from flightlab.errors import ConfigError, FlightlabError
+from flightlab.mission import Mission, load_mission
+
+EPILOG = (
+    "exit codes: 0 completed, 1 internal error, 2 bad input, 3 completed with safety "
+    "violations, 4 aborted (vehicles brought to a safe state), 130 interrupted"
+)
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be 0 or more, got {value}")
+    return value
+
+
+def make_run_dir(root: Path, mission_name: str) -> Path:
+    """Create ``root/<YYYYmmdd-HHMMSS>-<mission>`` (suffixed ``-2``, ``-3`` ... if taken)."""
+    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    safe = "".join(c if c.isalnum() or c in "-_" else "_" for c in mission_name)
+    root.mkdir(parents=True, exist_ok=True)
+    for k in range(1, 1000):
+        path = root / (f"{stamp}-{safe}" if k == 1 else f"{stamp}-{safe}-{k}")
+        try:
+            path.mkdir()
+            return path
+        except FileExistsError:
+            continue
+    raise ConfigError("--runs-dir", f"cannot find a free run directory name in {root}")
+
+
+def _apply_overrides(mission: Mission, args: argparse.Namespace) -> Mission:
+    changes = {}
+    if args.seed is not None:
+        changes["seed"] = args.seed
+    if args.episodes is not None:
+        changes["episodes"] = mission.episodes.__class__(args.episodes, mission.episodes.max_steps)
+    if getattr(args, "realtime", False):
+        changes["sim"] = mission.sim.__class__(**{**mission.sim.__dict__, "mode": "realtime"})
+    return mission.replace(**changes) if changes else mission
+
+
+def _print_summary(summary: dict, run_dir: Path) -> None:
+    v = summary["violations"]
+    vtxt = ", ".join(f"{k} {n}" for k, n in v.items() if n) or "none"
+    tc = summary["tick_compute_s"]
+    trips = ", ".join(f"{k} {n}" for k, n in summary["watchdog_trips"].items()) or "none"
+    inter = ", ".join(f"{k} {n}" for k, n in summary["interventions"].items()) or "none"
+    sep = summary["min_separation_m"]
+    lines = [
+        f"{summary['mission']} on {summary['backend']} with {summary['policy']}: "
+        f"{summary['outcome']}, {summary['episodes']} episode(s), "
+        f"success {summary['success_rate'] * 100:.0f}%, {summary['steps']} steps",
+        f"  violation ticks: {vtxt}",
+    ]
+    if sep is not None:
+        lines.append(f"  separation: min {sep:.3f} m, max {summary['max_separation_m']:.3f} m")
+    if summary["min_obstacle_clearance_m"] is not None:
+        lines.append(f"  obstacle clearance: min {summary['min_obstacle_clearance_m']:.3f} m")
+    lines += [
+        f"  interventions: {inter}; watchdog trips: {trips}",
+        f"  tick compute: p50 {tc['p50'] * 1e3:.3f} ms, p99 {tc['p99'] * 1e3:.3f} ms, "
+        f"max {tc['max'] * 1e3:.3f} ms; deadline misses {summary['deadline_misses']}",
+    ]
+    if summary["reason"]:
+        lines.append(f"  reason: {summary['reason']}")
+    lines.append(f"  run directory: {run_dir}")
+    print("\n".join(lines))
+
+
+def cmd_fly(args: argparse.Namespace) -> int:
+    """Fly a mission; returns the exit code."""
+    from drivers import create_plant
+    from flightlab.clock import MonotonicClock
+    from flightlab.policies import make_policy
+    from flightlab.runner import run_flight
+
+    mission = _apply_overrides(load_mission(args.mission), args)
+    clock = MonotonicClock()
+    policy_name = args.policy or mission.policy.type
+    policy = make_policy(mission, policy_name)
+    plant = create_plant(args.backend, mission, clock=clock)
+    if args.run_dir:
+        run_dir = Path(args.run_dir)
+        if run_dir.exists() and any(run_dir.iterdir()):
+            raise ConfigError("--run-dir", f"{run_dir} exists and is not empty; choose a new one")
+    else:
+        run_dir = make_run_dir(Path(args.runs_dir), mission.name)
+    show = mission.telemetry.progress and not args.quiet
+
+    def progress(done: int, total: int, acc: object) -> None:
+        if show and total > 1:
+            eps = acc.episodes  # type: ignore[attr-defined]
+            ok = sum(e["success"] for e in eps)
+            print(f"\r  episode {done}/{total}, success {ok}/{len(eps)}", end="", file=sys.stderr)
+            if done == total:
+                print(file=sys.stderr)
+
+    realtime = args.backend != "sim" or mission.sim.mode == "realtime"
+    result = run_flight(
+        mission,
+        plant,
+        policy,
+        run_dir,
+        clock=clock,
+        backend=args.backend,
+        policy_name=policy_name,
+        pacing="realtime" if realtime else "lockstep",
+        progress=progress,
+    )
+    _print_summary(result.summary, run_dir)
+    if result.outcome == "interrupted":
+        return errors.EXIT_INTERRUPTED
+    if result.outcome == "aborted":
+        return errors.EXIT_ABORTED
+    if result.summary["violation_ticks"] > 0:
+        return errors.EXIT_SAFETY_VIOLATION
+    return errors.EXIT_OK
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    """Validate a mission and print it fully resolved."""
+    mission = load_mission(args.mission)
+    print(json.dumps(mission.to_data(), indent=2))
+    return errors.EXIT_OK
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of every command."""
+    from drivers import backend_names
+    from flightlab.policies import POLICY_TYPES
+
+    parser = argparse.ArgumentParser(
+        prog="flightlab",
+        description="Fly multi-agent missions through a safety chain; learn between batches.",
+        epilog=EPILOG,
+    )
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    fly = sub.add_parser("fly", help="fly a mission's episodes", epilog=EPILOG)
+    fly.add_argument("mission", help="mission YAML file, for example missions/connectivity.yaml")
+    fly.add_argument("--backend", default="sim", choices=backend_names(), help="plant backend")
+    fly.add_argument("--policy", choices=POLICY_TYPES, help="override the mission's policy")
+    fly.add_argument("--episodes", type=_positive_int, help="override the episode count")
+    fly.add_argument("--seed", type=_seed, help="override the mission's seed")
+    fly.add_argument("--runs-dir", default="runs", help="parent of new run directories")
+    fly.add_argument("--run-dir", help="exact run directory (must be new or empty)")
+    fly.add_argument("--realtime", action="store_true", help="sim: pace by the wall clock")
+    fly.add_argument("--quiet", action="store_true", help="no progress line")
+    fly.set_defaults(func=cmd_fly)
+
+    check = sub.add_parser("check", help="validate a mission and print it resolved", epilog=EPILOG)
+    check.add_argument("mission", help="mission YAML file")
+    check.set_defaults(func=cmd_check)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point: run a command and turn every error into one line and an exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args))
+    except FlightlabError as err:
+        print(f"flightlab: error: {err}", file=sys.stderr)
+        return err.exit_code
+    except KeyboardInterrupt:
+        print("flightlab: interrupted", file=sys.stderr)
+        return errors.EXIT_INTERRUPTED
+    except Exception as err:  # noqa: BLE001 - the last line of defence: one line, not a traceback
+        if os.environ.get("FLIGHTLAB_DEBUG"):
+            traceback.print_exc()
+        print(
+            f"flightlab: internal error ({type(err).__name__}: {err}); this is a bug - "
+            "rerun with FLIGHTLAB_DEBUG=1 for the traceback and report it",
+            file=sys.stderr,
+        )
+        return errors.EXIT_INTERNAL
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,66 @@
+"""The error hierarchy and the CLI's exit codes.
+
+Every error a user can cause carries a message that names the field or file and the fix; the CLI
+prints it as one line and exits with the code below, never with a traceback.
+"""
+
+from __future__ import annotations
+
+#: The flight completed and no constraint of the safe zone was violated.
+EXIT_OK = 0
+#: An unexpected internal error (a bug): please report it with the run directory.
+EXIT_INTERNAL = 1
+#: Bad input: a mission file, a command-line argument or a data file is wrong. Nothing was flown.
+EXIT_BAD_INPUT = 2
+#: The flight completed, but at least one constraint of the safe zone was violated.
+EXIT_SAFETY_VIOLATION = 3
+#: The flight was aborted (an unrecoverable watchdog trip or a plant failure); every vehicle was
+#: commanded to a safe state.
+EXIT_ABORTED = 4
+#: The operator interrupted the flight (Ctrl-C); every vehicle was landed or stopped.
+EXIT_INTERRUPTED = 130
+
+
+class FlightlabError(Exception):
+    """Base of every error flightlab raises on purpose."""
+
+    exit_code = EXIT_INTERNAL
+
+
+class ConfigError(FlightlabError):
+    """A mission, a configuration or a command-line value is invalid.
+
+    ``path`` is the dotted field path (``agents[1].start``) and the message says what to change.
+    """
+
+    exit_code = EXIT_BAD_INPUT
+
+    def __init__(self, path: str, problem: str, source: str | None = None) -> None:
+        self.path = path
+        self.problem = problem
+        self.source = source
+        where = f"{source}: " if source else ""
+        field = f"{path}: " if path else ""
+        super().__init__(f"{where}{field}{problem}")
+
+    def with_source(self, source: str) -> ConfigError:
+        """The same error, attributed to a file."""
+        return ConfigError(self.path, self.problem, source)
+
+
+class DataError(FlightlabError):
+    """A data file (flight records, demonstrations, checkpoints) is missing or unreadable."""
+
+    exit_code = EXIT_BAD_INPUT
+
+
+class PlantError(FlightlabError):
+    """A plant backend failed, or was used out of its lifecycle order."""
+
+    exit_code = EXIT_ABORTED
+
+
+class WatchdogTrip(FlightlabError):
+    """An unrecoverable watchdog trip ended the flight."""
+
+    exit_code = EXIT_ABORTED

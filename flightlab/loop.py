@@ -1,0 +1,232 @@
+"""The real-time control loop: observe -> policy -> safety chain -> watchdog -> command.
+
+The loop owns timing and limits; it receives a :class:`~flightlab.plant.Plant`, a policy, a
+safety chain, a watchdog, a recorder and a clock, and never imports a backend. One tick:
+
+1. ``plant.observe()`` gives the timestamped state of every agent and their health;
+2. the episode ends if every agent is at its goal (terminated) or the step budget is spent
+   (truncated); otherwise
+3. the policy proposes an action ``(N, 2)``;
+4. the safety chain's layers filter it in order, each returning an action and a reason code;
+5. the watchdog checks the tick's compute time, the state's age, the geofence and the plant's
+   health, and may hold a safe command (stop), land or stop the vehicles;
+6. the action is sent with ``plant.command()`` and the whole tick is recorded.
+
+Pacing is ``lockstep`` (no sleeping: a simulator steps once per command, as fast as possible) or
+``realtime`` (each tick starts on the period's grid of the injected clock).
+
+Example::
+
+    loop = ControlLoop(mission, plant, make_policy(mission), build_chain(mission),
+                       Watchdog(mission), recorder, MonotonicClock())
+    result = loop.run()
+    result.outcome, result.summary["success_rate"]
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+
+from flightlab.clock import Clock
+from flightlab.errors import FlightlabError
+from flightlab.mission import Mission
+from flightlab.plant import Phase, Plant, flight
+from flightlab.policies import Policy
+from flightlab.records import (
+    TERMINAL_ABORTED,
+    TERMINAL_GOAL,
+    TERMINAL_NONE,
+    TERMINAL_TRUNCATED,
+    FlightRecorder,
+)
+from flightlab.reward import all_at_goal, reward
+from flightlab.summary import SummaryAccumulator
+from safety.layers import SafetyChain
+from safety.watchdog import Response, Watchdog, worst
+
+Outcome = Literal["completed", "aborted", "interrupted"]
+
+
+@dataclass(frozen=True)
+class FlightResult:
+    """How a flight ended, and its summary (the content of ``summary.json``)."""
+
+    outcome: Outcome
+    reason: str
+    summary: dict[str, Any]
+
+
+ProgressFn = Callable[[int, int, SummaryAccumulator], None]
+
+
+class ControlLoop:
+    """Flies a mission's episodes on a plant through the safety chain."""
+
+    def __init__(
+        self,
+        mission: Mission,
+        plant: Plant,
+        policy: Policy,
+        chain: SafetyChain,
+        watchdog: Watchdog,
+        recorder: FlightRecorder,
+        clock: Clock,
+        *,
+        pacing: Literal["lockstep", "realtime"] = "lockstep",
+        episodes: int | None = None,
+        progress: ProgressFn | None = None,
+    ) -> None:
+        self.mission = mission
+        self.plant = plant
+        self.policy = policy
+        self.chain = chain
+        self.watchdog = watchdog
+        self.recorder = recorder
+        self.clock = clock
+        self.pacing = pacing
+        self.n_episodes = episodes if episodes is not None else mission.episodes.count
+        self.progress = progress
+        self.acc = SummaryAccumulator(mission, chain.names)
+        self._episode = 0
+
+    def run(self, **summary_extra: Any) -> FlightResult:
+        """Fly every episode. Always lands or stops the vehicles and closes the records."""
+        outcome: Outcome = "completed"
+        reason = ""
+        wall0 = time.monotonic()
+        try:
+            with flight(self.plant):
+                self._event("takeoff", "none", None, "all vehicles airborne")
+                for ep in range(self.n_episodes):
+                    self._episode = ep
+                    outcome, reason = self._fly_episode(ep)
+                    if self.progress:
+                        self.progress(ep + 1, self.n_episodes, self.acc)
+                    if outcome != "completed":
+                        break
+            landed = self.plant.phase is not Phase.STOPPED
+            self._event("landing" if landed else "stopped", "none", None, "flight over")
+        except FlightlabError as err:
+            outcome, reason = "aborted", str(err)
+            self._event("abort", "stop", None, reason)
+        finally:
+            summary = self.acc.summary(
+                outcome=outcome, reason=reason, wall_s=time.monotonic() - wall0, **summary_extra
+            )
+            self.recorder.close()
+        return FlightResult(outcome, reason, summary)
+
+    def _event(self, kind: str, response: str, agent: int | None, message: str) -> None:
+        self.recorder.event(
+            episode=self._episode,
+            t_s=self.clock.now(),
+            kind=kind,
+            response=response,
+            agent=agent,
+            message=message,
+        )
+
+    def _fly_episode(self, ep: int) -> tuple[Outcome, str]:
+        m = self.mission
+        plant, rec, acc = self.plant, self.recorder, self.acc
+        obs = plant.begin_episode(m.starts)
+        self.policy.reset(ep)
+        self.chain.reset()
+        self.watchdog.reset()
+        period = m.dt_s
+        budget = m.watchdog.overrun_factor * period
+        next_tick = self.clock.now()
+        ret = 0.0
+        step = 0
+        try:
+            while True:
+                t0 = self.clock.now()
+                if step > 0:
+                    obs = plant.observe()
+                r = float(reward(m, obs.state, step)) if step > 0 else 0.0
+                ret += r
+                terminal = TERMINAL_NONE
+                if bool(all_at_goal(m, obs.state)):
+                    terminal = TERMINAL_GOAL
+                elif step >= m.episodes.max_steps:
+                    terminal = TERMINAL_TRUNCATED
+                if terminal != TERMINAL_NONE:
+                    self._terminal_row(ep, step, obs, r, terminal)
+                    success = terminal == TERMINAL_GOAL
+                    outcome = "goal" if success else "truncated"
+                    rec.episode(episode=ep, steps=step, ret=ret, success=success, outcome=outcome)
+                    acc.add_episode(ep, step, ret, success, outcome)
+                    return "completed", ""
+                proposed = self.policy.act(obs)
+                result = self.chain.apply(obs.state, proposed)
+                compute_s = self.clock.now() - t0
+                trips = self.watchdog.check(obs, compute_s)
+                response = worst(trips)
+                for trip in trips:
+                    acc.add_trip(trip.kind)
+                    self._event(trip.kind, trip.response.name.lower(), trip.agent, trip.message)
+                if response >= Response.LAND:
+                    message = "; ".join(t.message for t in trips if t.response == response)
+                    self._terminal_row(ep, step, obs, r, TERMINAL_ABORTED)
+                    rec.episode(episode=ep, steps=step, ret=ret, success=False, outcome="aborted")
+                    acc.add_episode(ep, step, ret, False, "aborted")
+                    if response == Response.STOP:
+                        plant.emergency_stop(message)
+                    return "aborted", message
+                hold = response == Response.HOLD
+                executed = np.zeros_like(result.action) if hold else result.action
+                plant.command(executed)
+                names = [s.name for s in result.steps if s.intervened]
+                reasons = [s.reason for s in result.steps if s.intervened]
+                rec.tick(
+                    episode=ep,
+                    step=step,
+                    t_s=obs.t_s,
+                    state=obs.state,
+                    stamp=obs.stamp_s,
+                    proposed=proposed,
+                    executed=executed,
+                    reward=r,
+                    terminal=TERMINAL_NONE,
+                    intervened=",".join(names),
+                    compute_s=compute_s,
+                    deadline_met=compute_s <= budget,
+                    hold=hold,
+                    layers=result.steps,
+                )
+                acc.add_state(obs.state)
+                acc.add_step(compute_s, compute_s <= budget, names, reasons, hold)
+                step += 1
+                if self.pacing == "realtime":
+                    next_tick += period
+                    if self.clock.now() > next_tick + period:
+                        next_tick = self.clock.now()  # fell more than a period behind: re-anchor
+                    self.clock.sleep_until(next_tick)
+        except KeyboardInterrupt:
+            self._event("interrupted", "land", None, "operator interrupt (Ctrl-C)")
+            rec.episode(episode=ep, steps=step, ret=ret, success=False, outcome="interrupted")
+            acc.add_episode(ep, step, ret, False, "interrupted")
+            return "interrupted", "operator interrupt (Ctrl-C)"
+
+    def _terminal_row(self, ep: int, step: int, obs: Any, r: float, terminal: int) -> None:
+        self.recorder.tick(
+            episode=ep,
+            step=step,
+            t_s=obs.t_s,
+            state=obs.state,
+            stamp=obs.stamp_s,
+            proposed=None,
+            executed=None,
+            reward=r,
+            terminal=terminal,
+            intervened="",
+            compute_s=0.0,
+            deadline_met=True,
+            hold=False,
+        )
+        self.acc.add_state(obs.state)

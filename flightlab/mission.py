@@ -1,0 +1,435 @@
+"""Missions: YAML files turned into one frozen, validated :class:`Mission`.
+
+A mission says who flies (agents with start poses and goals), where (the workspace boundary B and
+static circular obstacles), under which constraints (the geometric safe zone Z: collision,
+connectivity, obstacle clearance, boundary), how fast (action bounds, control rate, episodes), for
+what reward (the paper's constants), under which watchdog limits, with which policy and safety
+chain, and with which simulator fidelity. Units are SI: metres, seconds, radians.
+
+Example::
+
+    from flightlab.mission import load_mission
+    mission = load_mission("missions/connectivity.yaml")
+    mission.dt_s, mission.n_agents          # 0.05, 2
+
+Every mistake raises :class:`~flightlab.errors.ConfigError` naming the file, the field path and
+what to change; nothing is flown.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import yaml
+
+from flightlab.config import join, parse, spec, to_data
+from flightlab.errors import ConfigError
+
+Vec2 = tuple[float, float]
+Pose = tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class Agent:
+    """One vehicle: a name, its start pose ``(x_m, y_m, theta_rad)`` and its goal ``(x_m, y_m)``."""
+
+    name: str
+    start: Pose
+    goal: Vec2
+    #: Backend address of the vehicle (for example a Crazyflie radio URI); sim ignores it.
+    uri: str | None = None
+
+
+@dataclass(frozen=True)
+class Workspace:
+    """The workspace boundary B: an axis-aligned rectangle, metres."""
+
+    x: Vec2 = spec((-2.0, 2.0), doc="x range [min, max], m")
+    y: Vec2 = spec((-2.0, 2.0), doc="y range [min, max], m")
+
+    def __post_init__(self) -> None:
+        for name, (lo, hi) in (("x", self.x), ("y", self.y)):
+            if not lo < hi:
+                raise ConfigError(name, f"min must be below max, got [{lo}, {hi}]")
+
+    def contains(self, p: Vec2, margin_m: float = 0.0) -> bool:
+        """True if ``p`` lies inside B shrunk by ``margin_m`` (negative margin: grown)."""
+        return (
+            self.x[0] + margin_m <= p[0] <= self.x[1] - margin_m
+            and self.y[0] + margin_m <= p[1] <= self.y[1] - margin_m
+        )
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """A static circular obstacle."""
+
+    centre: Vec2
+    radius_m: float = spec(lo=0.0, lo_open=True, doc="radius, m")
+
+
+@dataclass(frozen=True)
+class Collision:
+    """Pairwise collision avoidance: every pair at least ``min_separation_m`` apart."""
+
+    min_separation_m: float = spec(0.3, lo=0.0, lo_open=True)
+
+
+@dataclass(frozen=True)
+class Connectivity:
+    """Pairwise connectivity: every pair at most ``max_separation_m`` apart (the paper: 1.5 m)."""
+
+    max_separation_m: float = spec(1.5, lo=0.0, lo_open=True)
+
+
+@dataclass(frozen=True)
+class ObstacleClearance:
+    """Every agent's centre at least ``clearance_m`` outside every obstacle's radius."""
+
+    clearance_m: float = spec(0.1, lo=0.0)
+
+
+@dataclass(frozen=True)
+class Boundary:
+    """Every agent's centre at least ``margin_m`` inside the workspace boundary B."""
+
+    margin_m: float = spec(0.0, lo=0.0)
+
+
+@dataclass(frozen=True)
+class Constraints:
+    """The geometric safe zone Z. A constraint left out (or set to null) is not enforced."""
+
+    collision: Collision | None = None
+    connectivity: Connectivity | None = None
+    obstacle: ObstacleClearance | None = None
+    boundary: Boundary | None = None
+
+    def __post_init__(self) -> None:
+        if self.collision and self.connectivity:
+            if self.collision.min_separation_m >= self.connectivity.max_separation_m:
+                raise ConfigError(
+                    "collision.min_separation_m",
+                    f"{self.collision.min_separation_m} must be below "
+                    f"connectivity.max_separation_m ({self.connectivity.max_separation_m})",
+                )
+
+
+@dataclass(frozen=True)
+class Actions:
+    """Bounds of each agent's action: forward speed ``v`` (m/s) and turn rate ``omega`` (rad/s).
+
+    Both ranges must contain 0, since stopping is the safe command of the watchdog and the shield.
+    """
+
+    v: Vec2 = spec((0.0, 0.5), doc="[min, max] forward speed, m/s")
+    omega: Vec2 = spec((-1.5, 1.5), doc="[min, max] turn rate, rad/s")
+
+    def __post_init__(self) -> None:
+        for name, (lo, hi) in (("v", self.v), ("omega", self.omega)):
+            if not lo <= 0.0 <= hi or lo == hi:
+                raise ConfigError(
+                    name, f"range [{lo}, {hi}] must contain 0 (stopping is the safe command)"
+                )
+
+    @property
+    def low(self) -> np.ndarray:
+        """Per-agent lower bound ``[v_min, omega_min]``."""
+        return np.array([self.v[0], self.omega[0]])
+
+    @property
+    def high(self) -> np.ndarray:
+        """Per-agent upper bound ``[v_max, omega_max]``."""
+        return np.array([self.v[1], self.omega[1]])
+
+
+@dataclass(frozen=True)
+class Episodes:
+    """How many episodes to fly and how long each may last."""
+
+    count: int = spec(1, lo=1, hi=1_000_000)
+    max_steps: int = spec(300, lo=1, hi=10_000_000)
+
+
+@dataclass(frozen=True)
+class Reward:
+    """The paper's reward constants (section IV-A).
+
+    ``-c_n`` when any agent is outside B; ``c_p / sum(d_i)`` while not every agent is within
+    ``delta_m`` of its goal; ``r_goal - c_t * t_step`` once all are.
+    """
+
+    c_n: float = spec(10.0, lo=0.0, lo_open=True, doc="penalty for leaving B")
+    c_p: float = spec(0.1, lo=0.0, lo_open=True, doc="progress reward numerator, m")
+    delta_m: float = spec(0.1, lo=0.0, lo_open=True, doc="goal proximity, m")
+    r_goal: float = spec(100.0, lo=0.0, lo_open=True, doc="reward for all agents at goal")
+    c_t: float = spec(0.1, lo=0.0, doc="cost per step taken to reach the goals")
+
+
+@dataclass(frozen=True)
+class WatchdogLimits:
+    """Limits the watchdog enforces every tick (see ``safety/watchdog.py`` for the responses)."""
+
+    #: A tick whose compute time exceeds the period by this factor is an overrun.
+    overrun_factor: float = spec(1.0, lo=0.0, lo_open=True)
+    #: This many consecutive overruns end the flight (land); fewer only hold a safe command.
+    max_consecutive_overruns: int = spec(5, lo=1)
+    #: State older than this (s) holds a safe command for the tick.
+    stale_hold_s: float = spec(0.2, lo=0.0, lo_open=True)
+    #: State older than this (s) ends the flight (land).
+    stale_land_s: float = spec(1.0, lo=0.0, lo_open=True)
+    #: An agent this far (m) outside B trips the geofence: stop and land.
+    geofence_margin_m: float = spec(0.3, lo=0.0)
+    #: Battery below this (V) lands the vehicles gracefully.
+    battery_warn_v: float = spec(3.8, lo=0.0)
+    #: Battery below this (V) stops immediately.
+    battery_critical_v: float = spec(3.7, lo=0.0)
+
+    def __post_init__(self) -> None:
+        if self.stale_land_s < self.stale_hold_s:
+            raise ConfigError("stale_land_s", "must be at least stale_hold_s")
+        if self.battery_critical_v > self.battery_warn_v:
+            raise ConfigError("battery_critical_v", "must not exceed battery_warn_v")
+
+
+@dataclass(frozen=True)
+class Policy:
+    """The policy to fly: ``goto`` (go-to-goal controller) or ``random`` (uniform in bounds)."""
+
+    type: Literal["goto", "random"] = "goto"
+    #: goto: forward speed per metre of distance to the goal, 1/s.
+    k_v: float = spec(1.0, lo=0.0, lo_open=True)
+    #: goto: turn rate per radian of heading error, 1/s.
+    k_omega: float = spec(2.0, lo=0.0, lo_open=True)
+
+
+@dataclass(frozen=True)
+class PassthroughLayer:
+    """A layer that never changes the action (a placeholder slot in the chain)."""
+
+    layer: Literal["passthrough"] = "passthrough"
+
+
+@dataclass(frozen=True)
+class BoundsLayer:
+    """Clip the proposed action into the mission's action bounds, recording when it had to."""
+
+    layer: Literal["bounds"] = "bounds"
+
+
+LAYER_TYPES: dict[str, type] = {"passthrough": PassthroughLayer, "bounds": BoundsLayer}
+LayerSpec = PassthroughLayer | BoundsLayer
+
+
+@dataclass(frozen=True)
+class Safety:
+    """The safety chain: layers applied in order to the policy's proposal, before the watchdog."""
+
+    chain: tuple[LayerSpec, ...] = (BoundsLayer(),)
+
+
+@dataclass(frozen=True)
+class SimFaults:
+    """Fault knobs of the simulated plant, for exercising the watchdog. Times are sim seconds."""
+
+    #: Agent the faults below apply to.
+    agent: int = spec(0, lo=0)
+    #: From this time on the agent's link is reported lost and its observations stop.
+    link_lost_at_s: float | None = None
+    #: From this time on the agent's state stops updating (stale estimate), the link stays up.
+    state_frozen_at_s: float | None = None
+    #: Battery voltage at take-off, V.
+    battery_start_v: float = spec(4.1, lo=0.0)
+    #: Battery drain while flying, V/s.
+    battery_drain_v_per_s: float = spec(0.0, lo=0.0)
+
+
+@dataclass(frozen=True)
+class Sim:
+    """The simulated plant. Every fidelity knob is off by default."""
+
+    #: ``lockstep``: step once per command, as fast as possible; ``realtime``: paced by the clock.
+    mode: Literal["lockstep", "realtime"] = "lockstep"
+    #: Time constant of a first-order lag on the tracking of (v, omega), s; 0 = none.
+    lag_tau_s: float = spec(0.0, lo=0.0)
+    #: Standard deviation of position noise on observations, m.
+    pos_noise_m: float = spec(0.0, lo=0.0)
+    #: Standard deviation of heading noise on observations, rad.
+    heading_noise_rad: float = spec(0.0, lo=0.0)
+    #: Observation latency, s (rounded to whole steps).
+    latency_s: float = spec(0.0, lo=0.0, hi=10.0)
+    #: Probability that an agent's observation is not refreshed in a step.
+    dropout_prob: float = spec(0.0, lo=0.0, hi=0.99)
+    faults: SimFaults = SimFaults()
+
+
+@dataclass(frozen=True)
+class Telemetry:
+    """What the flight shows and records."""
+
+    #: Print a progress line on long runs.
+    progress: bool = True
+    #: Seconds of wall time between commits of the flight records (at most this much is lost).
+    commit_every_s: float = spec(1.0, lo=0.0, lo_open=True, hi=60.0)
+
+
+@dataclass(frozen=True)
+class Mission:
+    """A whole mission, validated. Build it with :func:`load_mission` or :func:`mission_from_data`."""
+
+    name: str
+    agents: tuple[Agent, ...]
+    description: str = "(no description)"
+    seed: int = spec(0, lo=0)
+    rate_hz: float = spec(20.0, lo=0.0, lo_open=True, hi=1000.0)
+    episodes: Episodes = Episodes()
+    workspace: Workspace = Workspace()
+    obstacles: tuple[Obstacle, ...] = ()
+    constraints: Constraints = Constraints()
+    actions: Actions = Actions()
+    reward: Reward = Reward()
+    watchdog: WatchdogLimits = WatchdogLimits()
+    policy: Policy = Policy()
+    safety: Safety = Safety()
+    sim: Sim = Sim()
+    telemetry: Telemetry = Telemetry()
+
+    def __post_init__(self) -> None:
+        _check_geometry(self)
+
+    @property
+    def n_agents(self) -> int:
+        """Number of agents N."""
+        return len(self.agents)
+
+    @property
+    def dt_s(self) -> float:
+        """Control period, s."""
+        return 1.0 / self.rate_hz
+
+    @property
+    def starts(self) -> np.ndarray:
+        """Start poses, shape ``(N, 3)``."""
+        return np.array([a.start for a in self.agents], dtype=float)
+
+    @property
+    def goals(self) -> np.ndarray:
+        """Goal positions, shape ``(N, 2)``."""
+        return np.array([a.goal for a in self.agents], dtype=float)
+
+    def replace(self, **changes: Any) -> Mission:
+        """A copy with some fields changed, validated again."""
+        return dataclasses.replace(self, **changes)
+
+    def to_data(self) -> dict[str, Any]:
+        """The fully resolved mission as plain data (saved with every run)."""
+        return to_data(self)
+
+
+def _check_geometry(m: Mission) -> None:
+    if not m.agents:
+        raise ConfigError("agents", "at least one agent is required")
+    names = [a.name for a in m.agents]
+    for i, name in enumerate(names):
+        if name in names[:i]:
+            raise ConfigError(join(join("agents", i), "name"), f"duplicate agent name {name!r}")
+    c = m.constraints
+    margin = c.boundary.margin_m if c.boundary else 0.0
+    clearance = c.obstacle.clearance_m if c.obstacle else 0.0
+    for i, a in enumerate(m.agents):
+        for key, p in (("start", a.start[:2]), ("goal", a.goal)):
+            path = join(join("agents", i), key)
+            if not m.workspace.contains(p, margin):
+                raise ConfigError(
+                    path,
+                    f"{list(p)} lies outside the workspace x {list(m.workspace.x)}, "
+                    f"y {list(m.workspace.y)} (margin {margin} m); move it inside",
+                )
+            for k, ob in enumerate(m.obstacles):
+                d = math.dist(p, ob.centre)
+                if d < ob.radius_m + clearance:
+                    raise ConfigError(
+                        path,
+                        f"{list(p)} is {d:.3f} m from obstacles[{k}] (centre {list(ob.centre)}), "
+                        f"inside its radius {ob.radius_m} m + clearance {clearance} m; move it out",
+                    )
+    for (_, a), (j, b) in itertools.combinations(enumerate(m.agents), 2):
+        for key, pa, pb in (("start", a.start[:2], b.start[:2]), ("goal", a.goal, b.goal)):
+            d = math.dist(pa, pb)
+            if c.collision and d < c.collision.min_separation_m:
+                raise ConfigError(
+                    join(join("agents", j), key),
+                    f"{a.name} and {b.name} {key}s are {d:.3f} m apart, below "
+                    f"constraints.collision.min_separation_m ({c.collision.min_separation_m}); "
+                    "move them apart",
+                )
+            if c.connectivity and d > c.connectivity.max_separation_m:
+                raise ConfigError(
+                    join(join("agents", j), key),
+                    f"{a.name} and {b.name} {key}s are {d:.3f} m apart, beyond "
+                    f"constraints.connectivity.max_separation_m "
+                    f"({c.connectivity.max_separation_m}); move them closer",
+                )
+    if m.sim.faults.agent >= len(m.agents):
+        raise ConfigError(
+            "sim.faults.agent", f"must name one of the {len(m.agents)} agents (0-based)"
+        )
+
+
+def _parse_layers(data: Any) -> Any:
+    """Resolve each chain entry's ``layer`` key to its spec class before generic parsing."""
+    if not isinstance(data, dict) or "chain" not in data:
+        return parse(Safety, data, "safety")
+    chain = data["chain"]
+    if not isinstance(chain, list):
+        raise ConfigError("safety.chain", f"must be a list of layers, got {chain!r}")
+    layers = []
+    for i, entry in enumerate(chain):
+        path = join("safety.chain", i)
+        if not isinstance(entry, dict) or "layer" not in entry:
+            raise ConfigError(path, f"must be a mapping with a 'layer' key, got {entry!r}")
+        kind = entry["layer"]
+        if kind not in LAYER_TYPES:
+            raise ConfigError(
+                join(path, "layer"), f"unknown layer {kind!r}; known: {', '.join(LAYER_TYPES)}"
+            )
+        layers.append(parse(LAYER_TYPES[kind], entry, path))
+    rest = {k: v for k, v in data.items() if k != "chain"}
+    return dataclasses.replace(parse(Safety, rest, "safety"), chain=tuple(layers))
+
+
+def mission_from_data(data: Any, source: str | None = None) -> Mission:
+    """Validate plain data (as loaded from YAML) into a :class:`Mission`."""
+    try:
+        if not isinstance(data, dict):
+            raise ConfigError("", "the file must hold a mapping (key: value lines) at the top")
+        rest = {k: v for k, v in data.items() if k != "safety"}
+        mission = parse(Mission, rest, "")
+        if "safety" in data:
+            mission = dataclasses.replace(mission, safety=_parse_layers(data["safety"]))
+        return mission
+    except ConfigError as err:
+        raise err.with_source(source) if source else err from None
+
+
+def load_mission(path: str | Path) -> Mission:
+    """Read and validate a mission YAML file."""
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError("", f"mission file not found; check the path ({p})", str(p))
+    try:
+        data = yaml.safe_load(p.read_text(encoding="utf-8"))
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        problem = getattr(err, "problem", None) or "invalid YAML"
+        raise ConfigError("", f"YAML syntax error{where}: {problem}", str(p)) from None
+    except (OSError, UnicodeDecodeError) as err:
+        raise ConfigError("", f"cannot read the file: {err}", str(p)) from None
+    return mission_from_data(data, str(p))

@@ -1,0 +1,67 @@
+"""One flight, from a validated mission to a finished run directory.
+
+Used by ``flightlab fly`` and by tests (which inject a clock, a policy or a plant)::
+
+    result = run_flight(mission, plant, policy, run_dir, clock=MonotonicClock())
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import sys
+from pathlib import Path
+from typing import Literal
+
+from flightlab.clock import Clock, MonotonicClock
+from flightlab.loop import ControlLoop, FlightResult, ProgressFn
+from flightlab.mission import Mission
+from flightlab.plant import Plant
+from flightlab.policies import Policy
+from flightlab.records import FlightRecorder, write_json_atomic
+from safety.layers import SafetyChain, build_chain
+from safety.watchdog import Watchdog
+
+
+def run_flight(
+    mission: Mission,
+    plant: Plant,
+    policy: Policy,
+    run_dir: Path,
+    *,
+    clock: Clock | None = None,
+    chain: SafetyChain | None = None,
+    backend: str = "sim",
+    policy_name: str = "goto",
+    pacing: Literal["lockstep", "realtime"] = "lockstep",
+    progress: ProgressFn | None = None,
+) -> FlightResult:
+    """Fly ``mission`` on ``plant`` and leave ``mission.json``, records and ``summary.json``."""
+    clock = clock or MonotonicClock()
+    chain = chain or build_chain(mission)
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(run_dir / "mission.json", mission.to_data())
+    meta = {
+        "mission": mission.to_data(),
+        "backend": backend,
+        "policy": policy_name,
+        "n_agents": mission.n_agents,
+        "dt_s": mission.dt_s,
+        "started": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+        "argv": sys.argv[1:],
+    }
+    recorder = FlightRecorder(run_dir, meta, chain.names, mission.telemetry.commit_every_s)
+    loop = ControlLoop(
+        mission,
+        plant,
+        policy,
+        chain,
+        Watchdog(mission),
+        recorder,
+        clock,
+        pacing=pacing,
+        progress=progress,
+    )
+    result = loop.run(backend=backend, policy=policy_name, run_dir=str(run_dir))
+    write_json_atomic(run_dir / "summary.json", result.summary)
+    return result

@@ -1,0 +1,20 @@
+# The paper's simulation 1: two agents whose straight paths cross at the same time. Flown with the
+# plain go-to-goal policy and no barrier in the chain they collide (exit code 3).
+name: collision
+description: Two agents whose straight-line paths cross at the origin must not collide.
+seed: 0
+rate_hz: 20
+episodes: {count: 3, max_steps: 300}
+workspace: {x: [-2.0, 2.0], y: [-2.0, 2.0]}
+agents:
+  - {name: cf1, start: [-1.5, 0.0, 0.0], goal: [1.5, 0.0]}
+  - {name: cf2, start: [0.0, -1.5, 1.5707963], goal: [0.0, 1.5]}
+constraints:
+  collision: {min_separation_m: 0.3}
+  boundary: {margin_m: 0.0}
+actions: {v: [0.0, 0.5], omega: [-1.5, 1.5]}
+reward: {c_n: 10.0, c_p: 0.1, delta_m: 0.1, r_goal: 100.0, c_t: 0.1}
+policy: {type: goto}
+safety:
+  chain:
+    - {layer: bounds}

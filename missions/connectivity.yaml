@@ -1,0 +1,21 @@
+# The paper's simulation 2: two agents that must stay within 1.5 m of each other while they fly to
+# their goals (and at least 0.3 m apart). This is the default mission of the quick start.
+name: connectivity
+description: Two agents fly to their goals while staying connected (separation <= 1.5 m).
+seed: 0
+rate_hz: 20
+episodes: {count: 3, max_steps: 300}
+workspace: {x: [-2.0, 2.0], y: [-2.0, 2.0]}
+agents:
+  - {name: cf1, start: [-1.5, 0.4, -0.6], goal: [1.5, 0.6]}
+  - {name: cf2, start: [-1.5, -0.4, 0.6], goal: [1.5, -0.6]}
+constraints:
+  collision: {min_separation_m: 0.3}
+  connectivity: {max_separation_m: 1.5}
+  boundary: {margin_m: 0.0}
+actions: {v: [0.0, 0.5], omega: [-1.5, 1.5]}
+reward: {c_n: 10.0, c_p: 0.1, delta_m: 0.1, r_goal: 100.0, c_t: 0.1}
+policy: {type: goto}
+safety:
+  chain:
+    - {layer: bounds}

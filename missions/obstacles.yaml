@@ -1,0 +1,26 @@
+# The paper's experiment: two Crazyflies among three static obstacles, with collision avoidance and
+# connectivity (<= 1.5 m) both enforced. Each straight path runs through an obstacle.
+name: obstacles
+description: Two agents among three static obstacles, avoiding collision and staying connected.
+seed: 0
+rate_hz: 20
+episodes: {count: 3, max_steps: 400}
+workspace: {x: [-2.0, 2.0], y: [-1.5, 1.5]}
+agents:
+  - {name: cf1, start: [-1.6, 0.4, 0.0], goal: [1.6, 0.4], uri: "radio://0/80/2M/E7E7E7E701"}
+  - {name: cf2, start: [-1.6, -0.4, 0.0], goal: [1.6, -0.4], uri: "radio://0/80/2M/E7E7E7E702"}
+obstacles:
+  - {centre: [-0.6, 0.4], radius_m: 0.25}
+  - {centre: [0.6, -0.4], radius_m: 0.25}
+  - {centre: [0.0, 0.0], radius_m: 0.15}
+constraints:
+  collision: {min_separation_m: 0.3}
+  connectivity: {max_separation_m: 1.5}
+  obstacle: {clearance_m: 0.1}
+  boundary: {margin_m: 0.0}
+actions: {v: [0.0, 0.5], omega: [-1.5, 1.5]}
+reward: {c_n: 10.0, c_p: 0.1, delta_m: 0.1, r_goal: 100.0, c_t: 0.1}
+policy: {type: goto}
+safety:
+  chain:
+    - {layer: bounds}

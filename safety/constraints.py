@@ -1,0 +1,122 @@
+"""The geometric safe zone Z of a mission, evaluated on joint states.
+
+Every constraint is written as a margin that is non-negative exactly when it holds:
+
+* collision, per pair ``i < j``: ``|p_i - p_j| - d_min``
+* connectivity, per pair: ``d_max - |p_i - p_j|``
+* obstacle, per agent and obstacle: ``|p_i - c_k| - (r_k + clearance)``
+* boundary, per agent: the distance from ``p_i`` to the nearest side of B, less the margin
+
+All functions take states of shape ``(..., N, 3)`` (any leading batch shape, for the shield's
+rollouts) and return arrays with the same leading shape.
+
+Example::
+
+    zone = SafeZone(mission)
+    zone.violations(state)      # {"collision": 0.0, "connectivity": 0.12, ...} worst amounts, m
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from flightlab.mission import Mission
+
+CONSTRAINT_TYPES: tuple[str, ...] = ("collision", "connectivity", "obstacle", "boundary")
+
+
+def pair_indices(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Index arrays ``(i, j)`` of all pairs ``i < j`` among ``n`` agents, in row-major order."""
+    i, j = np.triu_indices(n, k=1)
+    return i, j
+
+
+def separations(state: np.ndarray) -> np.ndarray:
+    """Pairwise distances ``(..., P)`` between agents, pairs in :func:`pair_indices` order, m."""
+    pos = np.asarray(state)[..., :2]
+    i, j = pair_indices(pos.shape[-2])
+    return np.linalg.norm(pos[..., i, :] - pos[..., j, :], axis=-1)
+
+
+def obstacle_distances(state: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """Distance of every agent's centre to every obstacle's centre, ``(..., N, K)``, m."""
+    pos = np.asarray(state)[..., :2]
+    return np.linalg.norm(pos[..., :, None, :] - centres, axis=-1)
+
+
+@dataclass(frozen=True)
+class Margins:
+    """Constraint margins of one or many states (negative = violated), m.
+
+    Arrays have the state's leading shape followed by: ``collision`` and ``connectivity`` ``(P,)``,
+    ``obstacle`` ``(N, K)``, ``boundary`` ``(N,)``. A constraint the mission does not enforce has a
+    trailing size of 0.
+    """
+
+    collision: np.ndarray
+    connectivity: np.ndarray
+    obstacle: np.ndarray
+    boundary: np.ndarray
+
+    def worst(self, kind: str) -> np.ndarray:
+        """The smallest margin of one constraint type, over its pairs/agents (+inf if none)."""
+        m = getattr(self, kind)
+        lead = m.shape[:-2] if kind == "obstacle" else m.shape[:-1]
+        flat = m.reshape(lead + (-1,))
+        if flat.shape[-1] == 0:
+            return np.full(lead, np.inf)
+        return flat.min(axis=-1)
+
+
+class SafeZone:
+    """The analytic constraints of a mission; holds configuration only."""
+
+    def __init__(self, mission: Mission) -> None:
+        c = mission.constraints
+        self.n_agents = mission.n_agents
+        self.d_min = c.collision.min_separation_m if c.collision else None
+        self.d_max = c.connectivity.max_separation_m if c.connectivity else None
+        self.centres = np.array([o.centre for o in mission.obstacles], dtype=float).reshape(-1, 2)
+        radii = np.array([o.radius_m for o in mission.obstacles], dtype=float)
+        self.keep_out = radii + (c.obstacle.clearance_m if c.obstacle else 0.0)
+        self.obstacles_on = c.obstacle is not None and len(mission.obstacles) > 0
+        ws = mission.workspace
+        self.bounds = np.array([ws.x[0], ws.x[1], ws.y[0], ws.y[1]])
+        self.boundary_margin = c.boundary.margin_m if c.boundary else None
+
+    def margins(self, state: np.ndarray) -> Margins:
+        """All constraint margins of ``state`` ``(..., N, 3)``."""
+        state = np.asarray(state, dtype=float)
+        lead = state.shape[:-2]
+        n = state.shape[-2]
+        sep = separations(state) if n > 1 else np.zeros(lead + (0,))
+        empty_p = np.zeros(lead + (0,))
+        collision = sep - self.d_min if self.d_min is not None else empty_p
+        connectivity = self.d_max - sep if self.d_max is not None else empty_p
+        if self.obstacles_on:
+            obstacle = obstacle_distances(state, self.centres) - self.keep_out
+        else:
+            obstacle = np.zeros(lead + (n, 0))
+        if self.boundary_margin is not None:
+            x, y = state[..., 0], state[..., 1]
+            b = self.bounds
+            inside = np.minimum.reduce([x - b[0], b[1] - x, y - b[2], b[3] - y])
+            boundary = inside - self.boundary_margin
+        else:
+            boundary = np.zeros(lead + (0,))
+        return Margins(collision, connectivity, obstacle, boundary)
+
+    def violations(self, state: np.ndarray) -> dict[str, np.ndarray]:
+        """Per constraint type, the amount by which ``state`` violates it (0 where it holds), m."""
+        m = self.margins(state)
+        return {k: np.maximum(-m.worst(k), 0.0) for k in CONSTRAINT_TYPES}
+
+    def is_safe(self, state: np.ndarray) -> np.ndarray:
+        """True where every constraint holds (shape: the state's leading shape)."""
+        m = self.margins(state)
+        ok = np.ones(np.asarray(state).shape[:-2], bool)
+        for k in CONSTRAINT_TYPES:
+            ok &= m.worst(k) >= 0.0
+        return ok

@@ -1,0 +1,158 @@
+"""Safety layers, all of one shape, and the chain that applies them in order.
+
+A layer holds configuration; ``filter(state, action)`` takes the joint state ``(N, 3)`` and the
+proposed action ``(N, 2)`` and returns :class:`Filtered`: the action it lets through, a reason
+code (``"pass"`` when it changed nothing) and details (numbers for the records). A failure inside a
+layer is reported as a reason code with a defined fallback action, never printed or raised.
+
+Example::
+
+    chain = build_chain(mission)
+    result = chain.apply(obs.state, proposed)
+    result.action, result.steps[0].reason
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import NamedTuple, Protocol
+
+import numpy as np
+
+from flightlab.mission import BoundsLayer, LayerSpec, Mission, PassthroughLayer
+
+PASS = "pass"
+
+
+class Filtered(NamedTuple):
+    """What a layer let through: the action, why it changed it (``"pass"``: it did not), details."""
+
+    action: np.ndarray
+    reason: str = PASS
+    details: Mapping[str, float] = {}
+
+    @property
+    def intervened(self) -> bool:
+        """True if the layer changed the action or flagged it."""
+        return self.reason != PASS
+
+
+class SafetyLayer(Protocol):
+    """One layer of the chain."""
+
+    name: str
+
+    def reset(self) -> None:
+        """Forget per-episode state (warm starts, counters)."""
+        ...
+
+    def filter(self, state: np.ndarray, action: np.ndarray) -> Filtered:
+        """Filter the proposed ``action`` ``(N, 2)`` at ``state`` ``(N, 3)``."""
+        ...
+
+
+class Passthrough:
+    """Lets every action through unchanged."""
+
+    name = "passthrough"
+
+    def reset(self) -> None:
+        """Nothing to forget."""
+
+    def filter(self, state: np.ndarray, action: np.ndarray) -> Filtered:
+        """Return ``action`` untouched."""
+        return Filtered(action)
+
+
+class Bounds:
+    """Clips the action into the action bounds; reason ``"clipped"`` when it had to."""
+
+    name = "bounds"
+
+    def __init__(self, low: np.ndarray, high: np.ndarray) -> None:
+        self.low = np.asarray(low, dtype=float)
+        self.high = np.asarray(high, dtype=float)
+
+    def reset(self) -> None:
+        """Nothing to forget."""
+
+    def filter(self, state: np.ndarray, action: np.ndarray) -> Filtered:
+        """Clip ``action`` into ``[low, high]``; non-finite entries become 0 (stop)."""
+        finite = np.isfinite(action)
+        a = np.where(finite, action, 0.0)
+        out = np.clip(a, self.low, self.high)
+        if not finite.all():
+            return Filtered(out, "non_finite", {"moved": float(np.linalg.norm(out - a))})
+        if np.array_equal(out, action):
+            return Filtered(action)
+        return Filtered(out, "clipped", {"moved": float(np.linalg.norm(out - action))})
+
+
+@dataclass(frozen=True)
+class LayerStep:
+    """One layer's part in one tick."""
+
+    name: str
+    action: np.ndarray
+    reason: str
+    details: Mapping[str, float]
+    time_s: float
+
+    @property
+    def intervened(self) -> bool:
+        """True if this layer changed or flagged the action."""
+        return self.reason != PASS
+
+
+@dataclass(frozen=True)
+class ChainResult:
+    """The outcome of the whole chain for one tick: each layer's step and the final action."""
+
+    action: np.ndarray
+    steps: tuple[LayerStep, ...]
+
+
+class SafetyChain:
+    """Applies its layers in order, timing each one."""
+
+    def __init__(self, layers: Sequence[SafetyLayer]) -> None:
+        self.layers = tuple(layers)
+        names = [layer.name for layer in self.layers]
+        # Two layers of one kind get numbered names so their records stay apart.
+        self.names = tuple(
+            f"{n}{names[:i].count(n)}" if names.count(n) > 1 else n for i, n in enumerate(names)
+        )
+
+    def reset(self) -> None:
+        """Reset every layer (start of an episode)."""
+        for layer in self.layers:
+            layer.reset()
+
+    def apply(self, state: np.ndarray, action: np.ndarray) -> ChainResult:
+        """Run the proposed ``action`` through every layer."""
+        steps = []
+        a = action
+        for name, layer in zip(self.names, self.layers):
+            t0 = time.perf_counter()
+            out = layer.filter(state, a)
+            steps.append(
+                LayerStep(name, out.action, out.reason, out.details, time.perf_counter() - t0)
+            )
+            a = out.action
+        return ChainResult(a, tuple(steps))
+
+
+def build_layer(spec: LayerSpec, mission: Mission) -> SafetyLayer:
+    """The layer a chain entry of the mission describes."""
+    if isinstance(spec, PassthroughLayer):
+        return Passthrough()
+    if isinstance(spec, BoundsLayer):
+        return Bounds(mission.actions.low, mission.actions.high)
+    raise TypeError(f"no layer for {spec!r}")
+
+
+def build_chain(mission: Mission) -> SafetyChain:
+    """The mission's configured chain."""
+    return SafetyChain([build_layer(s, mission) for s in mission.safety.chain])

@@ -1,0 +1,129 @@
+"""The watchdog: limits checked every tick, after the safety chain and before the command.
+
+Each trip has a defined response, recorded as an event:
+
+======================  ==========================================  ===========
+trip                    when                                        response
+======================  ==========================================  ===========
+``deadline_overrun``    tick compute time > overrun_factor x period  ``WARN``;
+                        ``max_consecutive_overruns`` in a row        ``LAND``
+``stale_state``         an agent's state older than stale_hold_s     ``HOLD``;
+                        older than stale_land_s                      ``LAND``
+``geofence``            an agent beyond B by more than the margin    ``LAND``
+``link_lost``           a vehicle's link is down                     ``LAND``
+``battery_low``         battery under battery_warn_v                 ``LAND``
+``battery_critical``    battery under battery_critical_v             ``STOP``
+``vehicle_locked``      a vehicle reports it is locked or crashed    ``STOP``
+======================  ==========================================  ===========
+
+``WARN`` flies on; ``HOLD`` commands every agent to stop (v = omega = 0) for this tick and flies
+on; ``LAND`` ends the flight with a graceful landing; ``STOP`` ends it with an emergency stop of
+the motors. ``LAND`` and ``STOP`` are unrecoverable: the flight is aborted.
+
+Example::
+
+    dog = Watchdog(mission)
+    trips = dog.check(obs, compute_s=0.003)
+    response = worst(trips)
+"""
+
+from __future__ import annotations
+
+import enum
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from flightlab.mission import Mission
+from flightlab.plant import Observation
+
+
+class Response(enum.IntEnum):
+    """What the loop does about a trip, in increasing severity."""
+
+    NONE = 0
+    WARN = 1
+    HOLD = 2
+    LAND = 3
+    STOP = 4
+
+
+@dataclass(frozen=True)
+class Trip:
+    """One watchdog trip: its kind, the response, the agent (or None for all), and a message."""
+
+    kind: str
+    response: Response
+    agent: int | None
+    message: str
+
+
+def worst(trips: Sequence[Trip]) -> Response:
+    """The most severe response among ``trips`` (``NONE`` if empty)."""
+    return max((t.response for t in trips), default=Response.NONE)
+
+
+class Watchdog:
+    """Checks the mission's watchdog limits. Its only state is the count of consecutive overruns."""
+
+    def __init__(self, mission: Mission) -> None:
+        self.limits = mission.watchdog
+        self.period_s = mission.dt_s
+        ws = mission.workspace
+        g = self.limits.geofence_margin_m
+        self._fence = (ws.x[0] - g, ws.x[1] + g, ws.y[0] - g, ws.y[1] + g)
+        self._overruns = 0
+
+    def reset(self) -> None:
+        """Forget the overrun streak."""
+        self._overruns = 0
+
+    def check(self, obs: Observation, compute_s: float) -> list[Trip]:
+        """All trips for this tick, given the observation and the tick's compute time (s)."""
+        lim = self.limits
+        trips: list[Trip] = []
+        budget = lim.overrun_factor * self.period_s
+        if compute_s > budget:
+            self._overruns += 1
+            land = self._overruns >= lim.max_consecutive_overruns
+            trips.append(
+                Trip(
+                    "deadline_overrun",
+                    Response.LAND if land else Response.WARN,
+                    None,
+                    f"tick took {compute_s * 1e3:.2f} ms, budget {budget * 1e3:.2f} ms "
+                    f"({self._overruns} in a row, limit {lim.max_consecutive_overruns})",
+                )
+            )
+        else:
+            self._overruns = 0
+        h = obs.health
+        for i in range(obs.state.shape[0]):
+            if h.locked[i]:
+                trips.append(Trip("vehicle_locked", Response.STOP, i, f"agent {i} is locked"))
+            if not h.link_ok[i]:
+                trips.append(Trip("link_lost", Response.LAND, i, f"agent {i} link lost"))
+            v = h.battery_v[i]
+            if np.isfinite(v) and v < lim.battery_critical_v:
+                trips.append(
+                    Trip("battery_critical", Response.STOP, i, f"agent {i} battery {v:.2f} V")
+                )
+            elif np.isfinite(v) and v < lim.battery_warn_v:
+                trips.append(Trip("battery_low", Response.LAND, i, f"agent {i} battery {v:.2f} V"))
+            age = obs.age_s[i]
+            if age > lim.stale_land_s:
+                trips.append(
+                    Trip("stale_state", Response.LAND, i, f"agent {i} state {age:.3f} s old")
+                )
+            elif age > lim.stale_hold_s:
+                trips.append(
+                    Trip("stale_state", Response.HOLD, i, f"agent {i} state {age:.3f} s old")
+                )
+            x, y = obs.state[i, 0], obs.state[i, 1]
+            f = self._fence
+            if not (f[0] <= x <= f[1] and f[2] <= y <= f[3]):
+                trips.append(
+                    Trip("geofence", Response.LAND, i, f"agent {i} at ({x:.2f}, {y:.2f}) m")
+                )
+        return trips
