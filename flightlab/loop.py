@@ -35,7 +35,7 @@ import numpy as np
 from flightlab.clock import Clock
 from flightlab.errors import FlightlabError
 from flightlab.mission import Mission
-from flightlab.plant import Phase, Plant, flight
+from flightlab.plant import Plant, flight
 from flightlab.policies import Policy
 from flightlab.records import (
     TERMINAL_ABORTED,
@@ -93,11 +93,13 @@ class ControlLoop:
         self.progress = progress
         self.acc = SummaryAccumulator(mission, chain.names)
         self._episode = 0
+        self._stopped = False
 
     def run(self, **summary_extra: Any) -> FlightResult:
         """Fly every episode. Always lands or stops the vehicles and closes the records."""
         outcome: Outcome = "completed"
         reason = ""
+        self._stopped = False
         wall0 = time.monotonic()
         try:
             with flight(self.plant):
@@ -109,8 +111,10 @@ class ControlLoop:
                         self.progress(ep + 1, self.n_episodes, self.acc)
                     if outcome != "completed":
                         break
-            landed = self.plant.phase is not Phase.STOPPED
-            self._event("landing" if landed else "stopped", "none", None, "flight over")
+            if self._stopped:
+                self._event("stopped", "stop", None, "motors stopped; vehicles closed")
+            else:
+                self._event("landing", "none", None, "vehicles landed and closed")
         except FlightlabError as err:
             outcome, reason = "aborted", str(err)
             self._event("abort", "stop", None, reason)
@@ -177,6 +181,7 @@ class ControlLoop:
                     acc.add_episode(ep, step, ret, False, "aborted")
                     if response == Response.STOP:
                         plant.emergency_stop(message)
+                        self._stopped = True
                     return "aborted", message
                 hold = response == Response.HOLD
                 executed = np.zeros_like(result.action) if hold else result.action

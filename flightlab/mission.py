@@ -238,7 +238,7 @@ class Safety:
 class SimFaults:
     """Fault knobs of the simulated plant, for exercising the watchdog. Times are sim seconds."""
 
-    #: Agent the faults below apply to.
+    #: Agent the link and state faults apply to (the battery knobs apply to every agent).
     agent: int = spec(0, lo=0)
     #: From this time on the agent's link is reported lost and its observations stop.
     link_lost_at_s: float | None = None
