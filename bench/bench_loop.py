@@ -72,11 +72,11 @@ def vec_steps_per_s(mission, n_envs, steps):
 
 
 def main() -> None:
-    print(f"machine: {platform.processor() or platform.machine()}, python {platform.python_version()}")
+    print(
+        f"machine: {platform.processor() or platform.machine()}, python {platform.python_version()}"
+    )
     for name in ("connectivity", "swap4"):
-        m = load_mission(ROOT / "missions" / f"{name}.yaml").replace(
-            episodes=Episodes(1, 300)
-        )
+        m = load_mission(ROOT / "missions" / f"{name}.yaml").replace(episodes=Episodes(1, 300))
         bare = bare_plant_tick_s(m, 6000)
         full, summary = loop_tick_s(m, 6000)
         tc = summary["tick_compute_s"]
@@ -91,8 +91,10 @@ def main() -> None:
         for n_envs in (1, 64, 1024):
             steps = max(50, 20000 // n_envs)
             v = vec_steps_per_s(m, n_envs, steps)
-            print(f"[sim] {name} (N={m.n_agents}): VecSim E={n_envs:<5d} {v:,.0f} env-steps/s "
-                  f"({v / plain:.2f}x)")
+            print(
+                f"[sim] {name} (N={m.n_agents}): VecSim E={n_envs:<5d} {v:,.0f} env-steps/s "
+                f"({v / plain:.2f}x)"
+            )
 
 
 if __name__ == "__main__":

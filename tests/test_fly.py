@@ -55,7 +55,9 @@ def recompute(mission_data, rec):
         )
         out["min_clear"] = clear.min()
         v["obstacle"] = (
-            int((clear < c["obstacle"]["clearance_m"]).any(axis=(1, 2)).sum()) if c["obstacle"] else 0
+            int((clear < c["obstacle"]["clearance_m"]).any(axis=(1, 2)).sum())
+            if c["obstacle"]
+            else 0
         )
     else:
         v["obstacle"] = 0
@@ -65,7 +67,12 @@ def recompute(mission_data, rec):
         v["boundary"] = 0
     else:
         x, y = pos[..., 0], pos[..., 1]
-        bad = (x < ws["x"][0] + m) | (x > ws["x"][1] - m) | (y < ws["y"][0] + m) | (y > ws["y"][1] - m)
+        bad = (
+            (x < ws["x"][0] + m)
+            | (x > ws["x"][1] - m)
+            | (y < ws["y"][0] + m)
+            | (y > ws["y"][1] - m)
+        )
         v["boundary"] = int(bad.any(axis=1).sum())
     return out
 
@@ -77,9 +84,14 @@ def test_every_shipped_mission_flies_and_summary_matches_records(path, tmp_path)
     assert summary["outcome"] == "completed"
     assert code == (3 if summary["violation_ticks"] else 0)
     mission_data = json.loads((run_dir / "mission.json").read_text())
-    assert mission_data == load_mission(path).replace(
-        episodes=load_mission(path).episodes.__class__(2, load_mission(path).episodes.max_steps)
-    ).to_data()
+    assert (
+        mission_data
+        == load_mission(path)
+        .replace(
+            episodes=load_mission(path).episodes.__class__(2, load_mission(path).episodes.max_steps)
+        )
+        .to_data()
+    )
     rec = load_records(run_dir)
     figures = recompute(mission_data, rec)
     assert summary["violations"] == figures["violations"]
@@ -149,9 +161,22 @@ def test_a_killed_flight_keeps_its_records(tmp_path):
     run_dir = tmp_path / "run"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "flightlab.cli", "fly", str(ROOT / "missions/connectivity.yaml"),
-         "--episodes", "100000", "--run-dir", str(run_dir), "--quiet"],
-        cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+        [
+            sys.executable,
+            "-m",
+            "flightlab.cli",
+            "fly",
+            str(ROOT / "missions/connectivity.yaml"),
+            "--episodes",
+            "100000",
+            "--run-dir",
+            str(run_dir),
+            "--quiet",
+        ],
+        cwd=ROOT,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
     )
     try:
         deadline = time.monotonic() + 30

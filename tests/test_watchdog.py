@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from drivers.sim import SimPlant
-from flightlab.clock import ManualClock
 from flightlab.cli import main
+from flightlab.clock import ManualClock
 from flightlab.plant import Health, Observation, Phase
 from flightlab.policies import GoToGoal
 from flightlab.records import TERMINAL_ABORTED, load_records
