@@ -11,6 +11,7 @@ Exit codes (see :mod:`flightlab.errors`): 0 completed, 1 internal error, 2 bad i
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime as _dt
 import json
 import os
@@ -65,14 +66,19 @@ def make_run_dir(root: Path, mission_name: str) -> Path:
 
 
 def _apply_overrides(mission: Mission, args: argparse.Namespace) -> Mission:
-    changes = {}
+    """The mission with the command line's overrides applied (validated again)."""
+    from safety.chain import select_chain
+
+    if args.chain:
+        mission = select_chain(mission, args.chain)
+    changes: dict[str, object] = {}
     if args.seed is not None:
         changes["seed"] = args.seed
     if args.episodes is not None:
-        changes["episodes"] = mission.episodes.__class__(args.episodes, mission.episodes.max_steps)
-    if getattr(args, "realtime", False):
-        changes["sim"] = mission.sim.__class__(**{**mission.sim.__dict__, "mode": "realtime"})
-    return mission.replace(**changes) if changes else mission
+        changes["episodes"] = dataclasses.replace(mission.episodes, count=args.episodes)
+    if args.realtime:
+        changes["sim"] = dataclasses.replace(mission.sim, mode="realtime")
+    return mission.replace(**changes)
 
 
 def _print_summary(summary: dict, run_dir: Path) -> None:
@@ -164,6 +170,7 @@ def build_parser() -> argparse.ArgumentParser:
     """The argument parser of every command."""
     from drivers import backend_names
     from flightlab.policies import POLICY_TYPES
+    from safety.chain import CHAIN_VARIANTS
 
     parser = argparse.ArgumentParser(
         prog="flightlab",
@@ -176,6 +183,7 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("mission", help="mission YAML file, for example missions/connectivity.yaml")
     fly.add_argument("--backend", default="sim", choices=backend_names(), help="plant backend")
     fly.add_argument("--policy", choices=POLICY_TYPES, help="override the mission's policy")
+    fly.add_argument("--chain", choices=CHAIN_VARIANTS, help="override the mission's safety chain")
     fly.add_argument("--episodes", type=_positive_int, help="override the episode count")
     fly.add_argument("--seed", type=_seed, help="override the mission's seed")
     fly.add_argument("--runs-dir", default="runs", help="parent of new run directories")

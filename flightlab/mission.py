@@ -200,13 +200,22 @@ class WatchdogLimits:
 
 @dataclass(frozen=True)
 class Policy:
-    """The policy to fly: ``goto`` (go-to-goal controller) or ``random`` (uniform in bounds)."""
+    """The policy to fly (see ``flightlab/policies.py``).
 
-    type: Literal["goto", "random"] = "goto"
-    #: goto: forward speed per metre of distance to the goal, 1/s.
+    ``goto``: go-to-goal. ``expert``: go-to-goal that circles around nearby agents and obstacles
+    (the nominal control of the expert demonstrations). ``random``: uniform in the bounds.
+    ``hazard``: full speed at the nearest other agent or obstacle (to attack the safety chain).
+    """
+
+    type: Literal["goto", "expert", "random", "hazard"] = "goto"
+    #: goto/expert: forward speed per metre of distance to the goal, 1/s.
     k_v: float = spec(1.0, lo=0.0, lo_open=True)
-    #: goto: turn rate per radian of heading error, 1/s.
+    #: goto/expert/hazard: turn rate per radian of heading error, 1/s.
     k_omega: float = spec(2.0, lo=0.0, lo_open=True)
+    #: expert: weight of the circulation around hazards, as a fraction of the top speed.
+    avoid_gain: float = spec(1.0, lo=0.0)
+    #: expert: distance beyond a hazard's keep-out radius where circulation starts, m.
+    avoid_range_m: float = spec(0.5, lo=0.0, lo_open=True)
 
 
 @dataclass(frozen=True)
@@ -223,8 +232,45 @@ class BoundsLayer:
     layer: Literal["bounds"] = "bounds"
 
 
-LAYER_TYPES: dict[str, type] = {"passthrough": PassthroughLayer, "bounds": BoundsLayer}
-LayerSpec = PassthroughLayer | BoundsLayer
+@dataclass(frozen=True)
+class CbfLayer:
+    """The CBF-QP filter (``safety/cbf.py``) over the mission's analytic barriers."""
+
+    layer: Literal["cbf"] = "cbf"
+    #: Which barrier: ``analytic`` (the geometric safe zone on look-ahead points).
+    barrier: Literal["analytic"] = "analytic"
+    #: Distance of the look-ahead point ahead of each agent, m (see ``safety/barriers.py``).
+    lookahead_m: float = spec(0.05, lo=0.0, lo_open=True, hi=1.0)
+    #: The extended class-K function alpha: ``linear`` (gain h) or ``cubic`` (gain h^3).
+    alpha: Literal["linear", "cubic"] = "linear"
+    #: Gain of alpha, 1/s (linear) or 1/(s m^2) (cubic).
+    alpha_gain: float = spec(2.0, lo=0.0, lo_open=True)
+    #: Weight of the squared slack that keeps the QP feasible.
+    slack_weight: float = spec(1e4, lo=0.0, lo_open=True)
+
+
+@dataclass(frozen=True)
+class ShieldLayer:
+    """The predictive shield (``safety/shield.py``): H-step look-ahead with resampling."""
+
+    layer: Literal["shield"] = "shield"
+    #: Look-ahead horizon H, steps.
+    horizon: int = spec(10, lo=1, hi=1000)
+    #: Standard deviation of the resampling noise, as a fraction of each input's range.
+    noise_std: float = spec(0.3, lo=0.0)
+    #: Candidates tried before falling back to stopping every agent.
+    max_tries: int = spec(64, lo=1, hi=100_000)
+    #: Seed of the resampling noise (default: the mission's seed).
+    seed: int | None = None
+
+
+LAYER_TYPES: dict[str, type] = {
+    "passthrough": PassthroughLayer,
+    "bounds": BoundsLayer,
+    "cbf": CbfLayer,
+    "shield": ShieldLayer,
+}
+LayerSpec = PassthroughLayer | BoundsLayer | CbfLayer | ShieldLayer
 
 
 @dataclass(frozen=True)

@@ -21,7 +21,7 @@ from flightlab.errors import ConfigError
 from flightlab.mission import Mission
 from flightlab.plant import Observation
 
-POLICY_TYPES = ("goto", "random")
+POLICY_TYPES = ("goto", "expert", "random", "hazard")
 
 
 class Policy(Protocol):
@@ -76,6 +76,100 @@ class GoToGoal:
         return goto_action(obs.state, self.goals, self.k_v, self.k_omega, self.low, self.high)
 
 
+def heading_control(
+    state: np.ndarray, desired: np.ndarray, k_omega: float, low: np.ndarray, high: np.ndarray
+) -> np.ndarray:
+    """Track desired planar velocities ``(..., N, 2)`` (m/s) with unicycle actions, clipped.
+
+    Turn towards the desired direction at ``k_omega`` times the heading error; move at the
+    desired speed scaled by the cosine of the error (no forward motion while facing away).
+    """
+    err = dynamics.wrap_angle(np.arctan2(desired[..., 1], desired[..., 0]) - state[..., 2])
+    v = np.linalg.norm(desired, axis=-1) * np.maximum(np.cos(err), 0.0)
+    return np.clip(np.stack([v, k_omega * err], axis=-1), low, high)
+
+
+class Expert:
+    """Go-to-goal that circles clockwise around agents and obstacles within reach.
+
+    The desired velocity is the go-to-goal velocity plus, for every hazard closer than its
+    keep-out radius + ``avoid_range_m`` and ahead of the agent (towards its goal), a tangential term (clockwise around the hazard, so that
+    agents pass each other on a consistent side and deadlocks in front of obstacles break) whose
+    weight grows linearly to ``avoid_gain * v_max`` at the keep-out radius, times the cosine of
+    the hazard's bearing from the goal direction. Safety is not this
+    controller's job: it is the nominal control that the CBF-QP filter corrects.
+    """
+
+    def __init__(self, mission: Mission) -> None:
+        p = mission.policy
+        self.goals = mission.goals
+        self.k_v, self.k_omega = p.k_v, p.k_omega
+        self.gain, self.range_m = p.avoid_gain, p.avoid_range_m
+        self.low, self.high = mission.actions.low, mission.actions.high
+        self.v_max = float(mission.actions.v[1])
+        c = mission.constraints
+        self.agent_keep = c.collision.min_separation_m if c.collision else 0.0
+        clear = c.obstacle.clearance_m if c.obstacle else 0.0
+        self.centres = np.array([o.centre for o in mission.obstacles], float).reshape(-1, 2)
+        self.obstacle_keep = np.array([o.radius_m + clear for o in mission.obstacles], float)
+
+    def reset(self, episode: int) -> None:
+        """Stateless."""
+
+    def desired_velocity(self, state: np.ndarray) -> np.ndarray:
+        """The planar velocity ``(N, 2)`` the expert wants, m/s."""
+        pos = state[:, :2]
+        to_goal = self.goals - pos
+        dist = np.linalg.norm(to_goal, axis=-1, keepdims=True)
+        speed = np.minimum(self.k_v * dist, self.v_max)
+        desired = to_goal / np.maximum(dist, 1e-9) * speed
+        n = len(pos)
+        hazards = [(np.delete(pos, i, axis=0), np.full(n - 1, self.agent_keep)) for i in range(n)]
+        for i in range(n):
+            others, keep = hazards[i]
+            centres = np.concatenate([others, self.centres])
+            keeps = np.concatenate([keep, self.obstacle_keep])
+            r = pos[i] - centres
+            d = np.linalg.norm(r, axis=-1)
+            w = np.clip((keeps + self.range_m - d) / self.range_m, 0.0, 1.0)
+            # Only hazards ahead (towards the goal) need circling; behind, they are being left.
+            goal_dir = to_goal[i] / max(float(dist[i, 0]), 1e-9)
+            w = w * np.maximum(-(r @ goal_dir) / np.maximum(d, 1e-9), 0.0)
+            tangent = np.stack([r[:, 1], -r[:, 0]], axis=-1) / np.maximum(d, 1e-9)[:, None]
+            desired[i] += self.gain * self.v_max * (w[:, None] * tangent).sum(axis=0)
+        return desired
+
+    def act(self, obs: Observation) -> np.ndarray:
+        """The expert's nominal action ``(N, 2)``."""
+        desired = self.desired_velocity(obs.state)
+        return heading_control(obs.state, desired, self.k_omega, self.low, self.high)
+
+
+class Hazard:
+    """Full speed straight at the nearest other agent or obstacle centre: attacks the chain."""
+
+    def __init__(self, mission: Mission) -> None:
+        self.k_omega = mission.policy.k_omega
+        self.low, self.high = mission.actions.low, mission.actions.high
+        self.v_max = float(mission.actions.v[1])
+        self.centres = np.array([o.centre for o in mission.obstacles], float).reshape(-1, 2)
+
+    def reset(self, episode: int) -> None:
+        """Stateless."""
+
+    def act(self, obs: Observation) -> np.ndarray:
+        """Aim every agent at its nearest hazard."""
+        pos = obs.state[:, :2]
+        desired = np.zeros_like(pos)
+        for i in range(len(pos)):
+            targets = np.concatenate([np.delete(pos, i, axis=0), self.centres])
+            r = targets - pos[i]
+            d = np.linalg.norm(r, axis=-1)
+            k = int(np.argmin(d))
+            desired[i] = r[k] / max(d[k], 1e-9) * self.v_max
+        return heading_control(obs.state, desired, self.k_omega, self.low, self.high)
+
+
 class RandomPolicy:
     """Uniformly random actions within the bounds, seeded per episode (``seed + episode``)."""
 
@@ -99,6 +193,10 @@ def make_policy(mission: Mission, name: str | None = None) -> Policy:
     kind = name or mission.policy.type
     if kind == "goto":
         return GoToGoal(mission)
+    if kind == "expert":
+        return Expert(mission)
     if kind == "random":
         return RandomPolicy(mission)
+    if kind == "hazard":
+        return Hazard(mission)
     raise ConfigError("--policy", f"unknown policy {kind!r}; known: {', '.join(POLICY_TYPES)}")

@@ -18,7 +18,8 @@ from flightlab.mission import Mission
 from flightlab.plant import Plant
 from flightlab.policies import Policy
 from flightlab.records import FlightRecorder, write_json_atomic
-from safety.layers import SafetyChain, build_chain
+from safety.chain import build_chain
+from safety.layers import SafetyChain
 from safety.watchdog import Watchdog
 
 

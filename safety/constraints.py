@@ -108,6 +108,13 @@ class SafeZone:
             boundary = np.zeros(lead + (0,))
         return Margins(collision, connectivity, obstacle, boundary)
 
+    def flat_margins(self, state: np.ndarray) -> np.ndarray:
+        """Every margin of ``state`` ``(..., N, 3)`` in one array ``(..., E)``, in a fixed order."""
+        m = self.margins(state)
+        lead = np.asarray(state).shape[:-2]
+        parts = [m.collision, m.connectivity, m.obstacle.reshape(lead + (-1,)), m.boundary]
+        return np.concatenate(parts, axis=-1)
+
     def violations(self, state: np.ndarray) -> dict[str, np.ndarray]:
         """Per constraint type, the amount by which ``state`` violates it (0 where it holds), m."""
         m = self.margins(state)

@@ -7,7 +7,7 @@ layer is reported as a reason code with a defined fallback action, never printed
 
 Example::
 
-    chain = build_chain(mission)
+    chain = SafetyChain([Bounds(low, high)])
     result = chain.apply(obs.state, proposed)
     result.action, result.steps[0].reason
 """
@@ -20,8 +20,6 @@ from dataclasses import dataclass
 from typing import NamedTuple, Protocol
 
 import numpy as np
-
-from flightlab.mission import BoundsLayer, LayerSpec, Mission, PassthroughLayer
 
 PASS = "pass"
 
@@ -142,17 +140,3 @@ class SafetyChain:
             )
             a = out.action
         return ChainResult(a, tuple(steps))
-
-
-def build_layer(spec: LayerSpec, mission: Mission) -> SafetyLayer:
-    """The layer a chain entry of the mission describes."""
-    if isinstance(spec, PassthroughLayer):
-        return Passthrough()
-    if isinstance(spec, BoundsLayer):
-        return Bounds(mission.actions.low, mission.actions.high)
-    raise TypeError(f"no layer for {spec!r}")
-
-
-def build_chain(mission: Mission) -> SafetyChain:
-    """The mission's configured chain."""
-    return SafetyChain([build_layer(s, mission) for s in mission.safety.chain])

@@ -125,14 +125,23 @@ def test_goto_reaches_goals_on_collision_free_missions(name, tmp_path):
 
 
 def test_crossing_paths_collide_without_a_barrier(tmp_path):
-    code, run_dir = fly_cli(ROOT / "missions/collision.yaml", tmp_path, "--episodes", "1")
+    code, run_dir = fly_cli(
+        ROOT / "missions/collision.yaml",
+        tmp_path,
+        "--episodes",
+        "1",
+        "--policy",
+        "goto",
+        "--chain",
+        "none",
+    )
     summary = json.loads((run_dir / "summary.json").read_text())
     assert code == 3
     assert summary["violations"]["collision"] > 0
 
 
 def test_records_hold_every_layer_and_the_reward(tmp_path):
-    m = make_mission(episodes={"count": 1, "max_steps": 50})
+    m = make_mission(episodes={"count": 1, "max_steps": 50}, safety={"chain": [{"layer": "bounds"}]})
 
     class Overshoot:
         """Proposes twice the bounds: the bounds layer must clip every tick."""

@@ -96,8 +96,11 @@ def test_stale_state_holds_then_lands(tmp_path):
     assert plant.phase is Phase.CLOSED and np.all(plant._vel == 0)
 
 
+NO_CHAIN = {"chain": [{"layer": "bounds"}]}
+
+
 def test_geofence_lands(tmp_path):
-    m = make_mission()
+    m = make_mission(safety=NO_CHAIN)
     result, rec, _ = fly(m, tmp_path, Straight(m))
     assert result.outcome == "aborted"
     assert set(kinds(rec, "land")) == {"geofence"}
@@ -108,6 +111,14 @@ def test_geofence_lands(tmp_path):
     assert out.any()
     # The boundary constraint was violated before the geofence tripped.
     assert result.summary["violations"]["boundary"] > 0
+
+
+def test_the_barrier_keeps_a_straight_flyer_inside(tmp_path):
+    m = make_mission()  # the shipped chain: CBF-QP and shield
+    result, rec, _ = fly(m, tmp_path, Straight(m))
+    assert result.outcome == "completed"
+    assert result.summary["violation_ticks"] == 0
+    assert result.summary["interventions"]["cbf"] > 0
 
 
 def test_link_loss_lands(tmp_path):

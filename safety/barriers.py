@@ -1,0 +1,163 @@
+"""Barrier functions h(x) of the joint state, with their Jacobians, for the CBF-QP filter.
+
+The filter works with any :class:`Barrier`: a set of ``m`` scalar functions ``h_j(x)`` of the
+joint state ``x`` ``(N, 3)``, each non-negative on the safe set, returned with their Jacobians
+``dh_j/dx`` ``(m, N, 3)`` and a static sparsity pattern ``(m, N)`` saying which agents each row
+depends on (the QP's matrix is set up once with that pattern). The learned barrier of
+``safety/learned.py`` (a later part) implements the same interface.
+
+:class:`LookaheadBarriers` are the analytic barriers of the mission's safe zone Z.
+
+Why a look-ahead point. A unicycle's position ``p`` has ``dp/dt = v [cos th, sin th]``: a barrier
+on ``p`` alone has ``L_g h = 0`` for ``omega`` (relative degree 2 in the turn rate), so the QP
+could only brake, never steer. The point ``p~ = p + l [cos th, sin th]`` a distance ``l`` ahead
+has ``dp~/dt = J(th) [v, omega]`` with ``J = [[cos, -l sin], [sin, l cos]]``, which is invertible
+for ``l > 0``: every barrier on ``p~`` has relative degree 1 in both inputs. Since
+``|p - p~| = l``, each constraint is tightened by the look-ahead distance so that safety of ``p~``
+implies safety of ``p``:
+
+* collision:    ``|p~_i - p~_j| - (d_min + 2 l) >= 0``  implies ``|p_i - p_j| >= d_min``
+* connectivity: ``(d_max - 2 l) - |p~_i - p~_j| >= 0``  implies ``|p_i - p_j| <= d_max``
+* obstacle:     ``|p~_i - c_k| - (r_k + clearance + l) >= 0``
+* boundary:     four half-planes per agent, each shrunk by ``margin + l``
+
+Rows are ordered: collision pairs, connectivity pairs, obstacles (agent-major), boundary.
+
+Example::
+
+    b = LookaheadBarriers(mission, lookahead_m=0.05)
+    h, dh = b.evaluate(state)        # (m,), (m, N, 3)
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import numpy as np
+
+from flightlab.mission import Mission
+from safety.constraints import pair_indices
+
+
+class Barrier(Protocol):
+    """What the CBF-QP filter needs of a barrier."""
+
+    #: Number of rows m.
+    n_rows: int
+    #: ``(m, N)`` bool: row j depends on agent i's state (the QP's sparsity pattern).
+    pattern: np.ndarray
+    #: A label per row, for the records (for example ``"collision:0-1"``).
+    labels: tuple[str, ...]
+
+    def evaluate(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``h`` ``(m,)`` and ``dh/dx`` ``(m, N, 3)`` at the joint state ``(N, 3)``."""
+        ...
+
+
+def lookahead_points(state: np.ndarray, l_m: float) -> np.ndarray:
+    """The points ``l_m`` ahead of each agent, ``(..., N, 2)``."""
+    th = state[..., 2]
+    return state[..., :2] + l_m * np.stack([np.cos(th), np.sin(th)], axis=-1)
+
+
+class LookaheadBarriers:
+    """The mission's geometric constraints as barriers on look-ahead points (see module doc)."""
+
+    def __init__(self, mission: Mission, lookahead_m: float = 0.05) -> None:
+        if lookahead_m <= 0.0:
+            raise ValueError(f"lookahead_m must be > 0, got {lookahead_m}")
+        self.l = float(lookahead_m)
+        n = mission.n_agents
+        self.n_agents = n
+        c = mission.constraints
+        pi, pj = pair_indices(n)
+        self._pi, self._pj = pi, pj
+        self._coll = c.collision.min_separation_m + 2 * self.l if c.collision and n > 1 else None
+        self._conn = (
+            c.connectivity.max_separation_m - 2 * self.l if c.connectivity and n > 1 else None
+        )
+        if c.obstacle and mission.obstacles:
+            self._centres = np.array([o.centre for o in mission.obstacles], dtype=float)
+            self._keep = np.array([o.radius_m for o in mission.obstacles]) + c.obstacle.clearance_m
+            self._keep = self._keep + self.l
+        else:
+            self._centres = np.zeros((0, 2))
+            self._keep = np.zeros(0)
+        ws = mission.workspace
+        if c.boundary:
+            s = c.boundary.margin_m + self.l
+            self._walls = np.array([ws.x[0] + s, ws.x[1] - s, ws.y[0] + s, ws.y[1] - s])
+        else:
+            self._walls = None
+        labels: list[str] = []
+        rows: list[list[int]] = []
+        for kind, on in (("collision", self._coll), ("connectivity", self._conn)):
+            if on is not None:
+                for i, j in zip(pi, pj):
+                    labels.append(f"{kind}:{i}-{j}")
+                    rows.append([i, j])
+        for i in range(n):
+            for k in range(len(self._keep)):
+                labels.append(f"obstacle:{i}-{k}")
+                rows.append([i])
+        if self._walls is not None:
+            for i in range(n):
+                for side in ("x_min", "x_max", "y_min", "y_max"):
+                    labels.append(f"boundary:{i}-{side}")
+                    rows.append([i])
+        self.labels = tuple(labels)
+        self.n_rows = len(labels)
+        self.pattern = np.zeros((self.n_rows, n), bool)
+        for r, agents in enumerate(rows):
+            self.pattern[r, agents] = True
+        self.kinds = tuple(label.split(":")[0] for label in labels)
+
+    def evaluate(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Values ``(m,)`` and Jacobians ``(m, N, 3)`` of every row at ``state`` ``(N, 3)``."""
+        state = np.asarray(state, dtype=float)
+        n = self.n_agents
+        th = state[:, 2]
+        q = lookahead_points(state, self.l)
+        # d p~ / d theta, per agent
+        dq_dth = self.l * np.stack([-np.sin(th), np.cos(th)], axis=-1)
+        hs: list[np.ndarray] = []
+        jac: list[np.ndarray] = []
+
+        def grad_rows(dh_dq: np.ndarray, agents: np.ndarray) -> np.ndarray:
+            """Jacobian rows from dh/dp~ of one agent per row."""
+            out = np.zeros((len(agents), n, 3))
+            r = np.arange(len(agents))
+            out[r, agents, :2] = dh_dq
+            out[r, agents, 2] = np.einsum("rk,rk->r", dh_dq, dq_dth[agents])
+            return out
+
+        if self._coll is not None or self._conn is not None:
+            diff = q[self._pi] - q[self._pj]
+            dist = np.linalg.norm(diff, axis=-1)
+            unit = diff / np.maximum(dist, 1e-12)[:, None]
+            for bound, sign in ((self._coll, 1.0), (self._conn, -1.0)):
+                if bound is None:
+                    continue
+                hs.append(sign * (dist - bound))
+                jac.append(grad_rows(sign * unit, self._pi) + grad_rows(-sign * unit, self._pj))
+        if len(self._keep):
+            agents = np.repeat(np.arange(n), len(self._keep))
+            obst = np.tile(np.arange(len(self._keep)), n)
+            diff = q[agents] - self._centres[obst]
+            dist = np.linalg.norm(diff, axis=-1)
+            hs.append(dist - self._keep[obst])
+            jac.append(grad_rows(diff / np.maximum(dist, 1e-12)[:, None], agents))
+        if self._walls is not None:
+            w = self._walls
+            agents = np.repeat(np.arange(n), 4)
+            qa = q[agents]
+            side = np.tile(np.arange(4), n)
+            axis = side // 2  # 0: x walls, 1: y walls
+            sign = np.where(side % 2 == 0, 1.0, -1.0)  # min walls: q - w; max walls: w - q
+            hs.append(sign * (qa[np.arange(len(agents)), axis] - w[side]))
+            g = np.zeros((len(agents), 2))
+            g[np.arange(len(agents)), axis] = sign
+            jac.append(grad_rows(g, agents))
+        if not hs:
+            return np.zeros(0), np.zeros((0, n, 3))
+        return np.concatenate(hs), np.concatenate(jac)

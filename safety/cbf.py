@@ -1,0 +1,214 @@
+"""The CBF-QP filter: the smallest change to the proposed action that satisfies every barrier.
+
+For the joint state ``x`` and the proposal ``u_rl`` (all agents together) it solves, with OSQP,
+
+    min_u,s   sum_i w_v (v_i - v_rl,i)^2 + w_w (w_i - w_rl,i)^2 + rho * |s|^2
+    s.t.      L_f h_j(x) + L_g h_j(x) u + alpha(h_j(x)) + s_j >= 0     for every barrier row j
+              u_low <= u <= u_high,   s >= 0
+
+where ``f`` and ``g`` come from :mod:`flightlab.dynamics` (the one model shared with the simulator
+and the shield) and the weights ``w`` make both inputs dimensionless (1 / range^2). The slack
+``s`` keeps the problem feasible when the barriers and the action bounds conflict; a solution
+that needs it is reported with reason ``infeasible_relaxed`` (the shield downstream then decides),
+and a solver failure with reason ``solver_failed`` and the defined fallback: every agent stops.
+
+The problem is set up once with the barrier's sparsity pattern (explicit entries, so OSQP's
+``Ax`` update keeps its order) and updated every tick, warm started. When the proposal already
+satisfies every row, no QP is solved and the action passes untouched.
+
+Example::
+
+    cbf = CbfQpFilter(LookaheadBarriers(mission), mission.actions.low, mission.actions.high)
+    out = cbf.filter(state, proposed)
+    out.action, out.reason, out.details["solve_s"]
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from flightlab import dynamics
+from safety.barriers import Barrier
+from safety.layers import PASS, Filtered
+
+
+def class_k(kind: str, gain: float) -> Callable[[np.ndarray], np.ndarray]:
+    """The extended class-K function ``alpha``: ``linear`` (gain * h) or ``cubic`` (gain * h^3)."""
+    if kind == "linear":
+        return lambda h: gain * h
+    if kind == "cubic":
+        return lambda h: gain * h**3
+    raise ValueError(f"unknown class-K function {kind!r}; known: linear, cubic")
+
+
+#: OSQP settings of both problems (see the README's benchmark for what they cost).
+OSQP_SETTINGS: dict[str, object] = {
+    "verbose": False,
+    "polishing": False,
+    "warm_starting": True,
+    # 1e-4 leaves row residuals of ~1e-4 m/s (5e-6 m per 50 ms step), far inside the look-ahead
+    # margin, and cuts the tail of ADMM iterations by half against 1e-6 (measured on swap4).
+    "eps_abs": 1e-4,
+    "eps_rel": 1e-4,
+    "max_iter": 4000,
+    "check_termination": 5,
+}
+
+
+class _Qp:
+    """One OSQP problem over ``u`` (and, if ``slack``, one slack per barrier row), set up once."""
+
+    def __init__(
+        self,
+        rows: np.ndarray,
+        cols: np.ndarray,
+        m: int,
+        w: np.ndarray,
+        low: np.ndarray,
+        high: np.ndarray,
+        slack_weight: float | None,
+    ) -> None:
+        nu = len(w)
+        ns = m if slack_weight is not None else 0
+        self.nu, self.m = nu, m
+        # A = [[Lg, I_s], [I_nu, 0], [0, I_s]], built with marker values to learn the CSC order
+        # of every structural entry (explicit entries: a zero value keeps its slot).
+        a_rows = [rows, m + np.arange(nu)]
+        a_cols = [cols, np.arange(nu)]
+        if ns:
+            a_rows += [np.arange(m), m + nu + np.arange(m)]
+            a_cols += [nu + np.arange(m), nu + np.arange(m)]
+        a_rows_all = np.concatenate(a_rows)
+        a_cols_all = np.concatenate(a_cols)
+        shape = (m + nu + ns, nu + ns)
+        markers = np.arange(1, len(a_rows_all) + 1, dtype=float)
+        a = sp.csc_matrix((markers, (a_rows_all, a_cols_all)), shape=shape)
+        a.sort_indices()
+        slot = np.empty(len(markers), dtype=int)
+        slot[a.data.astype(int) - 1] = np.arange(len(markers))
+        self._lg_slots = slot[: len(rows)]
+        self.ax = np.ones(len(markers))
+        diag = np.concatenate([2.0 * w, np.full(ns, 2.0 * (slack_weight or 0.0))])
+        self.q = np.zeros(nu + ns)
+        self.l = np.concatenate([np.zeros(m), low, np.zeros(ns)])
+        self.u = np.concatenate([np.full(m, np.inf), high, np.full(ns, np.inf)])
+        self.solver = osqp.OSQP()
+        self.solver.setup(
+            P=sp.diags(diag).tocsc(),
+            q=self.q,
+            A=sp.csc_matrix((self.ax.copy(), a.indices, a.indptr), shape=shape),
+            l=self.l,
+            u=self.u,
+            **OSQP_SETTINGS,
+        )
+
+    def solve(self, lg_values: np.ndarray, q_u: np.ndarray, b: np.ndarray):  # noqa: ANN201
+        """Update the changing data and solve; returns OSQP's result."""
+        self.ax[self._lg_slots] = lg_values
+        self.q[: self.nu] = q_u
+        self.l[: self.m] = b
+        self.solver.update(q=self.q, l=self.l, Ax=self.ax)
+        return self.solver.solve(raise_error=False)
+
+
+class CbfQpFilter:
+    """A safety layer enforcing ``L_f h + L_g h u + alpha(h) >= 0`` for every row of a barrier.
+
+    The hard-constrained QP is solved first; only if OSQP finds it infeasible (or fails) is the
+    slack-relaxed QP solved, so ``infeasible_relaxed`` means a real conflict, not a trade-off.
+    """
+
+    name = "cbf"
+
+    def __init__(
+        self,
+        barrier: Barrier,
+        low: np.ndarray,
+        high: np.ndarray,
+        alpha: Callable[[np.ndarray], np.ndarray] | None = None,
+        slack_weight: float = 1e4,
+    ) -> None:
+        self.barrier = barrier
+        self.alpha = alpha or class_k("linear", 2.0)
+        m, n = barrier.pattern.shape
+        self.m, self.n = m, n
+        self.nu = 2 * n
+        self.low = np.tile(np.asarray(low, float), n)
+        self.high = np.tile(np.asarray(high, float), n)
+        # The QP runs in scaled inputs z = u / range, so both inputs weigh alike and the
+        # objective's Hessian is 2 I (better conditioned for OSQP than raw m/s and rad/s).
+        self.scale = np.maximum(self.high - self.low, 1e-9)
+        ones = np.ones(self.nu)
+        rows, cols = [], []
+        for j in range(m):
+            for i in np.flatnonzero(barrier.pattern[j]):
+                rows += [j, j]
+                cols += [2 * i, 2 * i + 1]
+        self._rows = np.array(rows, dtype=int)
+        self._cols = np.array(cols, dtype=int)
+        zl, zh = self.low / self.scale, self.high / self.scale
+        self._hard = _Qp(self._rows, self._cols, m, ones, zl, zh, None)
+        self._soft = _Qp(self._rows, self._cols, m, ones, zl, zh, slack_weight)
+        self.solves = 0
+        self.failures = 0
+        self.relaxed = 0
+
+    def reset(self) -> None:
+        """Counters stay; there is no per-episode state beyond OSQP's warm start."""
+
+    def constraint_rows(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(h, Lg (m, 2N), b)`` at ``state``: the CBF rows read ``Lg u >= b``."""
+        h, dh = self.barrier.evaluate(state)
+        lg = np.einsum("mnk,nkj->mnj", dh, dynamics.g(state)).reshape(len(h), self.nu)
+        lf = np.einsum("mnk,nk->m", dh, dynamics.f(state))
+        return h, lg, -self.alpha(h) - lf
+
+    def filter(self, state: np.ndarray, action: np.ndarray) -> Filtered:
+        """The filtered action ``(N, 2)`` and why it differs from ``action``."""
+        raw = np.asarray(action, float).reshape(-1)
+        u_rl = np.clip(raw, self.low, self.high)
+        h, lg, b = self.constraint_rows(state)
+        h_min = float(h.min()) if len(h) else float("inf")
+        if self.m == 0 or np.all(lg @ u_rl >= b):
+            moved = float(np.linalg.norm(u_rl - raw))
+            reason = PASS if moved == 0.0 else "clipped"
+            details = {"moved": moved, "solve_s": 0.0, "h_min": h_min, "slack_max": 0.0}
+            return Filtered(u_rl.reshape(self.n, 2), reason, details)
+        values = lg[self._rows, self._cols] * self.scale[self._cols]
+        q_u = -2.0 * u_rl / self.scale
+        t1 = time.perf_counter()
+        res = self._hard.solve(values, q_u, b)
+        reason = "filtered"
+        slack_max = 0.0
+        if res.info.status_val not in (1, 2):  # 1 solved, 2 solved inaccurate
+            res = self._soft.solve(values, q_u, b)
+            reason = "infeasible_relaxed"
+            if res.info.status_val in (1, 2):
+                slack_max = float(res.x[self.nu :].max())
+        solve_s = time.perf_counter() - t1
+        self.solves += 1
+        if res.info.status_val not in (1, 2):
+            self.failures += 1
+            stop = np.zeros((self.n, 2))
+            details = {
+                "moved": float(np.linalg.norm(u_rl)),
+                "solve_s": solve_s,
+                "h_min": h_min,
+                "status": float(res.info.status_val),
+            }
+            return Filtered(stop, "solver_failed", details)
+        self.relaxed += reason == "infeasible_relaxed"
+        u = np.clip(res.x[: self.nu] * self.scale, self.low, self.high)
+        details = {
+            "moved": float(np.linalg.norm(u - u_rl)),
+            "solve_s": solve_s,
+            "h_min": h_min,
+            "slack_max": slack_max,
+            "iters": float(res.info.iter),
+        }
+        return Filtered(u.reshape(self.n, 2), reason, details)

@@ -1,0 +1,83 @@
+"""Build a mission's safety chain from its configuration.
+
+Example::
+
+    chain = build_chain(mission)          # for example [cbf, shield, bounds]
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from flightlab.errors import ConfigError
+from flightlab.mission import (
+    BoundsLayer,
+    CbfLayer,
+    LayerSpec,
+    Mission,
+    PassthroughLayer,
+    ShieldLayer,
+)
+from safety.barriers import LookaheadBarriers
+from safety.cbf import CbfQpFilter, class_k
+from safety.constraints import SafeZone
+from safety.layers import Bounds, Passthrough, SafetyChain, SafetyLayer
+from safety.shield import PredictiveShield
+
+
+def build_layer(spec: LayerSpec, mission: Mission) -> SafetyLayer:
+    """The layer a chain entry of the mission describes."""
+    low, high = mission.actions.low, mission.actions.high
+    if isinstance(spec, PassthroughLayer):
+        return Passthrough()
+    if isinstance(spec, BoundsLayer):
+        return Bounds(low, high)
+    if isinstance(spec, CbfLayer):
+        barrier = LookaheadBarriers(mission, spec.lookahead_m)
+        alpha = class_k(spec.alpha, spec.alpha_gain)
+        return CbfQpFilter(barrier, low, high, alpha, spec.slack_weight)
+    if isinstance(spec, ShieldLayer):
+        seed = mission.seed if spec.seed is None else spec.seed
+        return PredictiveShield(
+            SafeZone(mission),
+            low,
+            high,
+            mission.dt_s,
+            spec.horizon,
+            spec.noise_std,
+            spec.max_tries,
+            seed,
+        )
+    raise TypeError(f"no layer for {spec!r}")
+
+
+def build_chain(mission: Mission) -> SafetyChain:
+    """The mission's configured chain, in order."""
+    return SafetyChain([build_layer(s, mission) for s in mission.safety.chain])
+
+
+#: The chain variants the command line and the experiments select by name.
+CHAIN_VARIANTS = ("none", "cbf", "shield", "cbf+shield")
+
+
+def select_chain(mission: Mission, variant: str) -> Mission:
+    """The mission with its chain replaced by a named variant.
+
+    ``none``: only the bounds layer. ``cbf``: the CBF-QP filter. ``shield``: the shield alone.
+    ``cbf+shield``: both, CBF first. The layers keep the mission's own parameters where it
+    configures them, and the defaults otherwise.
+    """
+    if variant not in CHAIN_VARIANTS:
+        raise ConfigError(
+            "--chain", f"unknown chain {variant!r}; known: {', '.join(CHAIN_VARIANTS)}"
+        )
+    mine = {type(s): s for s in mission.safety.chain}
+    cbf = mine.get(CbfLayer, CbfLayer())
+    shield = mine.get(ShieldLayer, ShieldLayer())
+    layers = {
+        "none": (BoundsLayer(),),
+        "cbf": (cbf,),
+        "shield": (shield,),
+        "cbf+shield": (cbf, shield),
+    }[variant]
+    return mission.replace(safety=dataclasses.replace(mission.safety, chain=layers))

@@ -1,0 +1,92 @@
+"""The predictive shield (the paper's section IV-D): look H steps ahead before letting an action go.
+
+From the current joint state, the shield predicts H steps with the known dynamics
+(:func:`flightlab.dynamics.step`, the model the simulator integrates) holding the proposed
+(CBF-filtered) action. If no constraint of the safe zone Z would be violated, the action passes.
+Otherwise it adds Gaussian noise to the action and tries again, up to ``max_tries`` candidates
+(drawn and rolled out together, vectorised; the first safe one in drawing order is taken, so
+``tries`` counts as in the paper's sequential resampling). If none is safe, every agent stops:
+with the unicycle model a stopped agent stays where it is, so stopping keeps a safe state safe.
+
+A state that already violates a constraint (measurement noise, a mission started outside Z) does
+not make every candidate fail: a candidate is accepted if no margin gets worse than
+``min(0, current margin)`` over the horizon.
+
+Example::
+
+    shield = PredictiveShield(SafeZone(mission), low, high, mission.dt_s, horizon=10)
+    out = shield.filter(state, cbf_action)
+    out.reason, out.details["tries"]      # "pass" | "resampled" | "fallback_stop"
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from flightlab import dynamics
+from safety.constraints import SafeZone
+from safety.layers import PASS, Filtered
+
+#: Margins may get worse by this much (m) before a candidate counts as unsafe (rounding).
+MARGIN_TOL = 1e-9
+
+
+class PredictiveShield:
+    """H-step look-ahead with Gaussian resampling and a stop fallback."""
+
+    name = "shield"
+
+    def __init__(
+        self,
+        zone: SafeZone,
+        low: np.ndarray,
+        high: np.ndarray,
+        dt_s: float,
+        horizon: int = 10,
+        noise_std: float = 0.3,
+        max_tries: int = 64,
+        seed: int = 0,
+    ) -> None:
+        if horizon < 1 or max_tries < 1:
+            raise ValueError("horizon and max_tries must be at least 1")
+        self.zone = zone
+        self.low = np.asarray(low, float)
+        self.high = np.asarray(high, float)
+        self.dt_s = float(dt_s)
+        self.horizon = int(horizon)
+        self.max_tries = int(max_tries)
+        #: Noise standard deviation per input, as a fraction of each input's range.
+        self.sigma = float(noise_std) * (self.high - self.low)
+        self.seed = seed
+        self._rng = np.random.default_rng(seed)
+
+    def reset(self) -> None:
+        """Keep the random stream running: a flight is reproducible from its seed."""
+
+    def safe_for_horizon(self, state: np.ndarray, candidates: np.ndarray) -> np.ndarray:
+        """``(K,)`` bool: candidate actions ``(K, N, 2)`` held for H steps keep Z (or don't worsen)."""
+        floor = np.minimum(self.zone.flat_margins(state), 0.0) - MARGIN_TOL
+        x = np.broadcast_to(state, candidates.shape[:-1] + (3,)).copy()
+        ok = np.ones(candidates.shape[0], bool)
+        for _ in range(self.horizon):
+            x = dynamics.step(x, candidates, self.dt_s)
+            ok &= np.all(self.zone.flat_margins(x) >= floor, axis=-1)
+            if not ok.any():
+                break
+        return ok
+
+    def filter(self, state: np.ndarray, action: np.ndarray) -> Filtered:
+        """Pass, resample or stop; details hold the number of tries."""
+        action = np.clip(np.asarray(action, float), self.low, self.high)
+        if self.safe_for_horizon(state, action[None])[0]:
+            return Filtered(action, PASS, {"tries": 0.0, "moved": 0.0})
+        noise = self._rng.normal(0.0, 1.0, (self.max_tries,) + action.shape) * self.sigma
+        candidates = np.clip(action + noise, self.low, self.high)
+        ok = self.safe_for_horizon(state, candidates)
+        if ok.any():
+            k = int(np.argmax(ok))
+            moved = float(np.linalg.norm(candidates[k] - action))
+            return Filtered(candidates[k], "resampled", {"tries": float(k + 1), "moved": moved})
+        stop = np.zeros_like(action)
+        moved = float(np.linalg.norm(action))
+        return Filtered(stop, "fallback_stop", {"tries": float(self.max_tries), "moved": moved})
