@@ -245,8 +245,9 @@ class CbfLayer:
     alpha: Literal["linear", "cubic"] = "linear"
     #: Gain of alpha, 1/s (linear) or 1/(s m^2) (cubic).
     alpha_gain: float = spec(2.0, lo=0.0, lo_open=True)
-    #: Weight of the squared slack that keeps the QP feasible.
-    slack_weight: float = spec(1e4, lo=0.0, lo_open=True)
+    #: Weight of the squared slack of the relaxed QP (solved only when the hard one is
+    #: infeasible), in units of the scaled inputs (see ``safety/cbf.py``).
+    slack_weight: float = spec(100.0, lo=0.0, lo_open=True, hi=1e4)
 
 
 @dataclass(frozen=True)

@@ -83,6 +83,8 @@ class _Qp:
         if ns:
             a_rows += [np.arange(m), m + nu + np.arange(m)]
             a_cols += [nu + np.arange(m), nu + np.arange(m)]
+        # The slack runs scaled, s = s' / sqrt(rho), so the Hessian is 2 I throughout.
+        self.slack_scale = 1.0 / np.sqrt(slack_weight) if ns else 1.0
         a_rows_all = np.concatenate(a_rows)
         a_cols_all = np.concatenate(a_cols)
         shape = (m + nu + ns, nu + ns)
@@ -93,7 +95,9 @@ class _Qp:
         slot[a.data.astype(int) - 1] = np.arange(len(markers))
         self._lg_slots = slot[: len(rows)]
         self.ax = np.ones(len(markers))
-        diag = np.concatenate([2.0 * w, np.full(ns, 2.0 * (slack_weight or 0.0))])
+        if ns:
+            self.ax[slot[len(rows) + nu : len(rows) + nu + m]] = self.slack_scale
+        diag = np.concatenate([2.0 * w, np.full(ns, 2.0)])
         self.q = np.zeros(nu + ns)
         self.l = np.concatenate([np.zeros(m), low, np.zeros(ns)])
         self.u = np.concatenate([np.full(m, np.inf), high, np.full(ns, np.inf)])
@@ -121,6 +125,11 @@ class CbfQpFilter:
 
     The hard-constrained QP is solved first; only if OSQP finds it infeasible (or fails) is the
     slack-relaxed QP solved, so ``infeasible_relaxed`` means a real conflict, not a trade-off.
+    With ``f = 0`` (unicycles) stopping satisfies every row with ``h >= 0``, so the hard QP is
+    infeasible only where some ``h < 0``. The slack weight is in units of the scaled inputs
+    (action / range): 100 makes a row's violation by 0.1 cost as much as a full-range change of
+    one input. OSQP's ADMM converged in about 500 iterations at 1e2 and needed over 10^4 at 1e4
+    (measured on the toy infeasible problem of ``tests/test_cbf.py``), hence the default.
     """
 
     name = "cbf"
@@ -131,7 +140,7 @@ class CbfQpFilter:
         low: np.ndarray,
         high: np.ndarray,
         alpha: Callable[[np.ndarray], np.ndarray] | None = None,
-        slack_weight: float = 1e4,
+        slack_weight: float = 100.0,
     ) -> None:
         self.barrier = barrier
         self.alpha = alpha or class_k("linear", 2.0)
@@ -189,7 +198,7 @@ class CbfQpFilter:
             res = self._soft.solve(values, q_u, b)
             reason = "infeasible_relaxed"
             if res.info.status_val in (1, 2):
-                slack_max = float(res.x[self.nu :].max())
+                slack_max = float(res.x[self.nu :].max() * self._soft.slack_scale)
         solve_s = time.perf_counter() - t1
         self.solves += 1
         if res.info.status_val not in (1, 2):

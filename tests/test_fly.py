@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import itertools
 import json
 import os
 import signal
@@ -21,60 +20,13 @@ from flightlab.mission import load_mission
 from flightlab.records import load_records
 from flightlab.runner import run_flight
 from tests.conftest import MISSIONS, ROOT, make_mission
+from tests.helpers import recompute
 
 
 def fly_cli(mission_path, tmp_path, *extra):
     run_dir = tmp_path / "run"
     code = main(["fly", str(mission_path), "--run-dir", str(run_dir), "--quiet", *extra])
     return code, run_dir
-
-
-def recompute(mission_data, rec):
-    """Separations, clearances and violation ticks from the recorded states, by hand."""
-    pos = rec.state[..., :2]
-    n = pos.shape[1]
-    seps = np.stack(
-        [np.hypot(*(pos[:, i] - pos[:, j]).T) for i, j in itertools.combinations(range(n), 2)],
-        axis=1,
-    )
-    c = mission_data["constraints"]
-    out = {"min_sep": seps.min(), "max_sep": seps.max(), "violations": {}}
-    v = out["violations"]
-    v["collision"] = (
-        int((seps < c["collision"]["min_separation_m"]).any(axis=1).sum()) if c["collision"] else 0
-    )
-    v["connectivity"] = (
-        int((seps > c["connectivity"]["max_separation_m"]).any(axis=1).sum())
-        if c["connectivity"]
-        else 0
-    )
-    obs = mission_data["obstacles"]
-    if obs:
-        clear = np.stack(
-            [np.hypot(*(pos - o["centre"]).transpose(2, 0, 1)) - o["radius_m"] for o in obs], axis=2
-        )
-        out["min_clear"] = clear.min()
-        v["obstacle"] = (
-            int((clear < c["obstacle"]["clearance_m"]).any(axis=(1, 2)).sum())
-            if c["obstacle"]
-            else 0
-        )
-    else:
-        v["obstacle"] = 0
-    ws = mission_data["workspace"]
-    m = c["boundary"]["margin_m"] if c["boundary"] else None
-    if m is None:
-        v["boundary"] = 0
-    else:
-        x, y = pos[..., 0], pos[..., 1]
-        bad = (
-            (x < ws["x"][0] + m)
-            | (x > ws["x"][1] - m)
-            | (y < ws["y"][0] + m)
-            | (y > ws["y"][1] - m)
-        )
-        v["boundary"] = int(bad.any(axis=1).sum())
-    return out
 
 
 @pytest.mark.parametrize("path", MISSIONS, ids=lambda p: p.stem)
@@ -141,7 +93,9 @@ def test_crossing_paths_collide_without_a_barrier(tmp_path):
 
 
 def test_records_hold_every_layer_and_the_reward(tmp_path):
-    m = make_mission(episodes={"count": 1, "max_steps": 50}, safety={"chain": [{"layer": "bounds"}]})
+    m = make_mission(
+        episodes={"count": 1, "max_steps": 50}, safety={"chain": [{"layer": "bounds"}]}
+    )
 
     class Overshoot:
         """Proposes twice the bounds: the bounds layer must clip every tick."""

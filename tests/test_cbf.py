@@ -1,0 +1,108 @@
+"""The CBF-QP filter against closed-form and reference solutions."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.optimize import minimize
+
+from safety.barriers import LookaheadBarriers
+from safety.cbf import CbfQpFilter, class_k
+from tests.conftest import make_mission
+
+
+def one_agent_mission():
+    return make_mission(
+        "connectivity",
+        agents=[{"name": "a", "start": [1.5, 0.0, 0.3], "goal": [0.0, 0.0]}],
+        constraints={"boundary": {"margin_m": 0.0}},
+        actions={"v": [-0.5, 0.5], "omega": [-1.5, 1.5]},
+    )
+
+
+def test_single_active_row_matches_closed_form():
+    m = one_agent_mission()
+    cbf = CbfQpFilter(
+        LookaheadBarriers(m, 0.05), m.actions.low, m.actions.high, class_k("linear", 2.0)
+    )
+    x = np.array([[1.85, 0.0, 0.3]])
+    u_rl = np.array([[0.45, 0.4]])
+    h, lg, b = cbf.constraint_rows(x)
+    active = lg @ u_rl.reshape(-1) < b
+    assert active.sum() == 1  # only the x_max wall binds
+    a, bj = lg[active][0], b[active][0]
+    w = 1.0 / (m.actions.high - m.actions.low) ** 2
+    expected = u_rl.reshape(-1) + (bj - a @ u_rl.reshape(-1)) / np.sum(a**2 / w) * a / w
+    out = cbf.filter(x, u_rl)
+    assert out.reason == "filtered"
+    np.testing.assert_allclose(out.action.reshape(-1), expected, atol=2e-4)
+    assert a @ out.action.reshape(-1) >= bj - 1e-4  # the barrier condition holds
+
+
+def test_satisfied_rows_pass_without_solving():
+    m = one_agent_mission()
+    cbf = CbfQpFilter(LookaheadBarriers(m), m.actions.low, m.actions.high)
+    out = cbf.filter(np.array([[0.0, 0.0, 0.0]]), np.array([[0.3, 0.2]]))
+    assert out.reason == "pass" and cbf.solves == 0
+    np.testing.assert_array_equal(out.action, [[0.3, 0.2]])
+
+
+class WallBehind:
+    """A toy barrier h = -1 with dh/dx = (1, 0, 0): demands v >= alpha(1) = 2 m/s at heading 0."""
+
+    n_rows = 1
+    pattern = np.array([[True]])
+    labels = ("toy",)
+
+    def evaluate(self, state):
+        return np.array([-1.0]), np.array([[[1.0, 0.0, 0.0]]])
+
+
+def test_infeasible_qp_is_relaxed_and_reported():
+    m = one_agent_mission()
+    cbf = CbfQpFilter(WallBehind(), m.actions.low, m.actions.high, class_k("linear", 2.0))
+    out = cbf.filter(np.array([[0.0, 0.0, 0.0]]), np.array([[0.0, 0.0]]))
+    assert out.reason == "infeasible_relaxed"
+    assert cbf.relaxed == 1
+    np.testing.assert_allclose(out.action, [[0.5, 0.0]], atol=1e-3)  # as close as the bounds allow
+    assert out.details["slack_max"] == pytest.approx(1.5, abs=1e-2)
+
+
+def test_matches_a_dense_reference_solver():
+    m = make_mission("obstacles")
+    cbf = CbfQpFilter(LookaheadBarriers(m), m.actions.low, m.actions.high)
+    rng = np.random.default_rng(4)
+    low, high = np.tile(m.actions.low, 2), np.tile(m.actions.high, 2)
+    w = 1.0 / (high - low) ** 2
+    checked = 0
+    for _ in range(60):
+        x = m.starts.copy()
+        x[:, 0] += rng.uniform(0.3, 0.55)  # close to obstacle 0 / 1
+        x[:, 2] = rng.uniform(-1, 1, 2)
+        if cbf.constraint_rows(x)[0].min() < 0:
+            continue
+        u_rl = rng.uniform(m.actions.low, m.actions.high, (2, 2))
+        out = cbf.filter(x, u_rl)
+        if out.reason != "filtered":
+            continue
+        _, lg, b = cbf.constraint_rows(x)
+        ref = minimize(
+            lambda u: np.sum(w * (u - u_rl.reshape(-1)) ** 2),
+            u_rl.reshape(-1),
+            jac=lambda u: 2 * w * (u - u_rl.reshape(-1)),
+            bounds=list(zip(low, high)),
+            constraints=[{"type": "ineq", "fun": lambda u: lg @ u - b, "jac": lambda u: lg}],
+            method="SLSQP",
+            options={"ftol": 1e-12, "maxiter": 500},
+        )
+        assert ref.success
+        np.testing.assert_allclose(out.action.reshape(-1), ref.x, atol=5e-3)
+        checked += 1
+    assert checked >= 10
+
+
+def test_cubic_class_k():
+    alpha = class_k("cubic", 2.0)
+    assert alpha(np.array([0.5]))[0] == pytest.approx(0.25)
+    with pytest.raises(ValueError):
+        class_k("quadratic", 1.0)
