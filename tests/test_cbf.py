@@ -68,6 +68,19 @@ def test_infeasible_qp_is_relaxed_and_reported():
     assert out.details["slack_max"] == pytest.approx(1.5, abs=1e-2)
 
 
+def reference_qp(u_rl, lg, b, w, low, high):
+    """The same QP, dense, by SLSQP."""
+    return minimize(
+        lambda u: np.sum(w * (u - u_rl) ** 2),
+        u_rl,
+        jac=lambda u: 2 * w * (u - u_rl),
+        bounds=list(zip(low, high)),
+        constraints=[{"type": "ineq", "fun": lambda u: lg @ u - b, "jac": lambda u: lg}],
+        method="SLSQP",
+        options={"ftol": 1e-12, "maxiter": 500},
+    )
+
+
 def test_matches_a_dense_reference_solver():
     m = make_mission("obstacles")
     cbf = CbfQpFilter(LookaheadBarriers(m), m.actions.low, m.actions.high)
@@ -86,15 +99,7 @@ def test_matches_a_dense_reference_solver():
         if out.reason != "filtered":
             continue
         _, lg, b = cbf.constraint_rows(x)
-        ref = minimize(
-            lambda u: np.sum(w * (u - u_rl.reshape(-1)) ** 2),
-            u_rl.reshape(-1),
-            jac=lambda u: 2 * w * (u - u_rl.reshape(-1)),
-            bounds=list(zip(low, high)),
-            constraints=[{"type": "ineq", "fun": lambda u: lg @ u - b, "jac": lambda u: lg}],
-            method="SLSQP",
-            options={"ftol": 1e-12, "maxiter": 500},
-        )
+        ref = reference_qp(u_rl.reshape(-1), lg, b, w, low, high)
         assert ref.success
         np.testing.assert_allclose(out.action.reshape(-1), ref.x, atol=5e-3)
         checked += 1
