@@ -19,6 +19,7 @@ from flightlab.mission import Episodes, load_mission
 from flightlab.plant import flight
 from flightlab.policies import GoToGoal
 from flightlab.runner import run_flight
+from safety.chain import select_chain
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -76,7 +77,10 @@ def main() -> None:
         f"machine: {platform.processor() or platform.machine()}, python {platform.python_version()}"
     )
     for name in ("connectivity", "swap4"):
-        m = load_mission(ROOT / "missions" / f"{name}.yaml").replace(episodes=Episodes(1, 300))
+        # Bounds-only chain and the plain go-to-goal policy: this measures the loop itself; the
+        # chain's cost is bench/bench_chain.py's.
+        m = select_chain(load_mission(ROOT / "missions" / f"{name}.yaml"), "none")
+        m = m.replace(episodes=Episodes(1, 300))
         bare = bare_plant_tick_s(m, 6000)
         full, summary = loop_tick_s(m, 6000)
         tc = summary["tick_compute_s"]

@@ -50,6 +50,16 @@ def _seed(text: str) -> int:
     return value
 
 
+def _nonneg_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number, got {text!r}") from None
+    if not value >= 0.0:
+        raise argparse.ArgumentTypeError(f"must be 0 or more, got {value}")
+    return value
+
+
 def make_run_dir(root: Path, mission_name: str) -> Path:
     """Create ``root/<YYYYmmdd-HHMMSS>-<mission>`` (suffixed ``-2``, ``-3`` ... if taken)."""
     stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
@@ -159,6 +169,40 @@ def cmd_fly(args: argparse.Namespace) -> int:
     return errors.EXIT_OK
 
 
+def cmd_demos(args: argparse.Namespace) -> int:
+    """Record expert demonstrations, or turn recorded flights into demonstrations."""
+    from flightlab.demos import demos_from_runs, record_demos, save_demos
+
+    if bool(args.mission) == bool(args.from_run):
+        raise ConfigError("demos", "give either a MISSION to fly the expert or --from-run RUN...")
+    if args.from_run:
+        if not args.out:
+            raise ConfigError("--out", "is required with --from-run (the demonstrations file)")
+        demos = demos_from_runs([Path(r) for r in args.from_run])
+        path = save_demos(demos, args.out)
+        print(f"{len(demos)} demonstration pairs from {len(args.from_run)} run(s) -> {path}")
+        return errors.EXIT_OK
+    mission = load_mission(args.mission)
+    if args.episodes is not None:
+        mission = mission.replace(
+            episodes=dataclasses.replace(mission.episodes, count=args.episodes)
+        )
+    if args.seed is not None:
+        mission = mission.replace(seed=args.seed)
+    run_dir = make_run_dir(Path(args.runs_dir), f"{mission.name}-demos")
+    demos, result = record_demos(
+        mission, run_dir, start_noise_m=args.start_noise, start_heading_rad=args.start_heading
+    )
+    path = save_demos(demos, args.out) if args.out else run_dir / "demos.npz"
+    s = result.summary
+    print(
+        f"{len(demos)} demonstration pairs from {s['episodes']} expert episode(s) of "
+        f"{mission.name}: success {s['success_rate'] * 100:.0f}%, violation ticks "
+        f"{s['violation_ticks']} -> {path}"
+    )
+    return errors.EXIT_SAFETY_VIOLATION if s["violation_ticks"] else errors.EXIT_OK
+
+
 def cmd_check(args: argparse.Namespace) -> int:
     """Validate a mission and print it fully resolved."""
     mission = load_mission(args.mission)
@@ -191,6 +235,25 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--realtime", action="store_true", help="sim: pace by the wall clock")
     fly.add_argument("--quiet", action="store_true", help="no progress line")
     fly.set_defaults(func=cmd_fly)
+
+    demos = sub.add_parser(
+        "demos",
+        help="record expert demonstrations P_dem (or convert recorded flights)",
+        epilog=EPILOG,
+    )
+    demos.add_argument("mission", nargs="?", help="mission YAML file to fly the expert on")
+    demos.add_argument("--episodes", type=_positive_int, help="expert episodes to fly")
+    demos.add_argument("--seed", type=_seed, help="override the mission's seed")
+    demos.add_argument(
+        "--start-noise", type=_nonneg_float, default=0.1, help="start position noise, m (0.1)"
+    )
+    demos.add_argument(
+        "--start-heading", type=_nonneg_float, default=0.3, help="start heading noise, rad (0.3)"
+    )
+    demos.add_argument("--from-run", nargs="+", metavar="RUN", help="recorded run directories")
+    demos.add_argument("--out", help="demonstrations file to write (.npz)")
+    demos.add_argument("--runs-dir", default="runs", help="parent of new run directories")
+    demos.set_defaults(func=cmd_demos)
 
     check = sub.add_parser("check", help="validate a mission and print it resolved", epilog=EPILOG)
     check.add_argument("mission", help="mission YAML file")

@@ -57,11 +57,12 @@ def wrap_angle(a: np.ndarray | float) -> np.ndarray | float:
     return (np.asarray(a) + np.pi) % (2.0 * np.pi) - np.pi
 
 
-def step(x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+def step(x: np.ndarray, u: np.ndarray, dt: float | np.ndarray) -> np.ndarray:
     """Integrate a constant action over ``dt`` seconds, exactly.
 
-    Works on any leading shape: ``x`` is ``(..., 3)`` and ``u`` is ``(..., 2)`` (broadcast).
-    Returns a new array; heading is wrapped into ``[-pi, pi)``.
+    Works on any leading shape: ``x`` is ``(..., 3)`` and ``u`` is ``(..., 2)`` (broadcast);
+    ``dt`` is a scalar or an array broadcastable to the leading shape. Returns a new array;
+    heading is wrapped into ``[-pi, pi)``.
     """
     x = np.asarray(x, dtype=float)
     u = np.asarray(u, dtype=float)
@@ -76,11 +77,25 @@ def step(x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
     sinc = np.where(small, 1.0 - dth * dth / 24.0, np.sin(half) / np.where(small, 1.0, half))
     dist = v * dt * sinc
     mid = th + half
-    out = np.empty(np.broadcast_shapes(x.shape, u.shape[:-1] + (3,)))
+    out = np.empty(np.broadcast_shapes(x.shape, u.shape[:-1] + (3,), np.shape(dth) + (3,)))
     out[..., 0] = x[..., 0] + dist * np.cos(mid)
     out[..., 1] = x[..., 1] + dist * np.sin(mid)
     out[..., 2] = wrap_angle(th + dth)
     return out
+
+
+def rollout(x: np.ndarray, u: np.ndarray, dt: float, horizon: int) -> np.ndarray:
+    """States after 1..``horizon`` steps of ``dt`` holding the action ``u``: ``(H, ...)``.
+
+    A constant action traces the same arc whatever the step, so step k is one exact step of
+    ``k * dt`` from ``x``: the whole horizon is one vectorised evaluation, equal to repeated
+    :func:`step` calls up to rounding (tested).
+    """
+    x = np.asarray(x, dtype=float)
+    u = np.asarray(u, dtype=float)
+    lead = np.broadcast_shapes(x.shape[:-1], u.shape[:-1])
+    k = np.arange(1, horizon + 1, dtype=float).reshape((horizon,) + (1,) * len(lead))
+    return step(x, u, k * dt)
 
 
 def step_reference(

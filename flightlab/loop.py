@@ -62,6 +62,8 @@ class FlightResult:
 
 
 ProgressFn = Callable[[int, int, SummaryAccumulator], None]
+#: Start poses ``(N, 3)`` for an episode index (default: the mission's starts).
+StartsFn = Callable[[int], np.ndarray]
 
 
 class ControlLoop:
@@ -80,6 +82,7 @@ class ControlLoop:
         pacing: Literal["lockstep", "realtime"] = "lockstep",
         episodes: int | None = None,
         progress: ProgressFn | None = None,
+        starts: StartsFn | None = None,
     ) -> None:
         self.mission = mission
         self.plant = plant
@@ -91,6 +94,7 @@ class ControlLoop:
         self.pacing = pacing
         self.n_episodes = episodes if episodes is not None else mission.episodes.count
         self.progress = progress
+        self.starts = starts
         self.acc = SummaryAccumulator(mission, chain.names)
         self._episode = 0
         self._stopped = False
@@ -138,7 +142,7 @@ class ControlLoop:
     def _fly_episode(self, ep: int) -> tuple[Outcome, str]:
         m = self.mission
         plant, rec, acc = self.plant, self.recorder, self.acc
-        obs = plant.begin_episode(m.starts)
+        obs = plant.begin_episode(m.starts if self.starts is None else self.starts(ep))
         self.policy.reset(ep)
         self.chain.reset()
         self.watchdog.reset()

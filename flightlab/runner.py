@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Literal
 
 from flightlab.clock import Clock, MonotonicClock
-from flightlab.loop import ControlLoop, FlightResult, ProgressFn
+from flightlab.loop import ControlLoop, FlightResult, ProgressFn, StartsFn
 from flightlab.mission import Mission
 from flightlab.plant import Plant
 from flightlab.policies import Policy
@@ -35,6 +35,7 @@ def run_flight(
     policy_name: str = "goto",
     pacing: Literal["lockstep", "realtime"] = "lockstep",
     progress: ProgressFn | None = None,
+    starts: StartsFn | None = None,
 ) -> FlightResult:
     """Fly ``mission`` on ``plant`` and leave ``mission.json``, records and ``summary.json``."""
     clock = clock or MonotonicClock()
@@ -62,6 +63,7 @@ def run_flight(
         clock,
         pacing=pacing,
         progress=progress,
+        starts=starts,
     )
     result = loop.run(backend=backend, policy=policy_name, run_dir=str(run_dir))
     write_json_atomic(run_dir / "summary.json", result.summary)

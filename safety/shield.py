@@ -66,14 +66,8 @@ class PredictiveShield:
     def safe_for_horizon(self, state: np.ndarray, candidates: np.ndarray) -> np.ndarray:
         """``(K,)`` bool: candidate actions ``(K, N, 2)`` held for H steps keep Z (or don't worsen)."""
         floor = np.minimum(self.zone.flat_margins(state), 0.0) - MARGIN_TOL
-        x = np.broadcast_to(state, candidates.shape[:-1] + (3,)).copy()
-        ok = np.ones(candidates.shape[0], bool)
-        for _ in range(self.horizon):
-            x = dynamics.step(x, candidates, self.dt_s)
-            ok &= np.all(self.zone.flat_margins(x) >= floor, axis=-1)
-            if not ok.any():
-                break
-        return ok
+        states = dynamics.rollout(state, candidates, self.dt_s, self.horizon)  # (H, K, N, 3)
+        return np.all(self.zone.flat_margins(states) >= floor, axis=(0, 2))
 
     def filter(self, state: np.ndarray, action: np.ndarray) -> Filtered:
         """Pass, resample or stop; details hold the number of tries."""

@@ -71,3 +71,16 @@ def test_vecsim_partial_reset_and_clipping():
     vec.reset(mask=np.array([True, False, False]))
     np.testing.assert_allclose(vec.state[0], mission.starts, atol=1e-12)
     assert not np.allclose(vec.state[1], mission.starts)
+
+
+def test_rollout_equals_repeated_steps():
+    rng = np.random.default_rng(5)
+    x = rng.uniform(-1, 1, (7, 3, 3))
+    u = rng.uniform(-1, 1, (7, 3, 2))
+    u[0, :, 1] = 0.0
+    states = dynamics.rollout(x, u, 0.05, 12)
+    assert states.shape == (12, 7, 3, 3)
+    ref = x
+    for k in range(12):
+        ref = dynamics.step(ref, u, 0.05)
+        np.testing.assert_allclose(states[k], ref, atol=1e-12, rtol=0)
