@@ -209,7 +209,14 @@ class ControlLoop:
                     layers=result.steps,
                 )
                 acc.add_state(obs.state)
-                acc.add_step(compute_s, compute_s <= budget, names, reasons, hold)
+                acc.add_step(
+                    compute_s,
+                    compute_s <= budget,
+                    names,
+                    reasons,
+                    hold,
+                    {s.name: s.time_s for s in result.steps},
+                )
                 step += 1
                 if self.pacing == "realtime":
                     next_tick += period

@@ -31,6 +31,7 @@ class SummaryAccumulator:
         self.max_sep = -np.inf
         self.min_clear = np.inf
         self.compute: list[float] = []
+        self.layer_time: dict[str, list[float]] = {name: [] for name in layer_names}
         self.deadline_misses = 0
         self.holds = 0
         self.episodes: list[dict[str, Any]] = []
@@ -119,5 +120,10 @@ class SummaryAccumulator:
                 "max": float(c.max()),
             },
             "deadline_misses": self.deadline_misses,
+            "layer_time_s": {
+                name: {"p50": float(np.percentile(t, 50)), "p99": float(np.percentile(t, 99))}
+                for name, t in self.layer_time.items()
+                if t
+            },
             "episode_results": self.episodes,
         }

@@ -6,7 +6,8 @@ joint state ``x`` ``(N, 3)``, each non-negative on the safe set, returned with t
 depends on (the QP's matrix is set up once with that pattern). The learned barrier of
 ``safety/learned.py`` (a later part) implements the same interface.
 
-:class:`LookaheadBarriers` are the analytic barriers of the mission's safe zone Z.
+:class:`LookaheadBarriers` are the analytic barriers of the mission's safe zone Z; with
+``lookahead_m=0`` they are exactly Z's constraints on the agents' positions, with gradients.
 
 Why a look-ahead point. A unicycle's position ``p`` has ``dp/dt = v [cos th, sin th]``: a barrier
 on ``p`` alone has ``L_g h = 0`` for ``omega`` (relative degree 2 in the turn rate), so the QP
@@ -64,8 +65,8 @@ class LookaheadBarriers:
     """The mission's geometric constraints as barriers on look-ahead points (see module doc)."""
 
     def __init__(self, mission: Mission, lookahead_m: float = 0.05) -> None:
-        if lookahead_m <= 0.0:
-            raise ValueError(f"lookahead_m must be > 0, got {lookahead_m}")
+        if lookahead_m < 0.0:
+            raise ValueError(f"lookahead_m must be >= 0, got {lookahead_m}")
         self.l = float(lookahead_m)
         n = mission.n_agents
         self.n_agents = n
