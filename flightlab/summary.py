@@ -62,9 +62,12 @@ class SummaryAccumulator:
         intervened: list[str],
         reasons: list[str],
         hold: bool,
+        layer_times: dict[str, float] | None = None,
     ) -> None:
-        """A tick where an action was taken."""
+        """A tick where an action was taken (``layer_times``: seconds per layer)."""
         self.steps += 1
+        for name, t in (layer_times or {}).items():
+            self.layer_time[name].append(t)
         self.compute.append(compute_s)
         self.deadline_misses += not deadline_met
         self.holds += hold
