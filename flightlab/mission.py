@@ -233,12 +233,76 @@ class BoundsLayer:
 
 
 @dataclass(frozen=True)
+class LearnedCbf:
+    """Hyperparameters of the learned CBF (``safety/learned.py``), with the paper's names.
+
+    Sets live in the feature space of a pair of agents: the relative position of their look-ahead
+    points, z = p~_j - p~_i (m). Distances there are measured in the ``p_norm``.
+    """
+
+    #: Margin demanded on the safe expert states: h >= gamma_safe.
+    gamma_safe: float = spec(0.05, lo=0.0, lo_open=True)
+    #: Margin demanded on the layer samples: h <= -gamma_unsafe.
+    gamma_unsafe: float = spec(0.05, lo=0.0, lo_open=True)
+    #: Margin demanded of the derivative condition on expert pairs, 1/s.
+    gamma_exp: float = spec(0.01, lo=0.0, lo_open=True)
+    #: Weight of the regulariser |theta|^2.
+    lambda_theta: float = spec(1e-5, lo=0.0)
+    #: Weights of the hinge terms T_s, T_u, T_e (means over their sets).
+    lambda_s: float = spec(1.0, lo=0.0)
+    lambda_u: float = spec(1.0, lo=0.0)
+    lambda_e: float = spec(1.0, lo=0.0)
+    #: Radius of the balls around expert states whose union is D, m.
+    eps: float = spec(0.1, lo=0.0, lo_open=True)
+    #: Width of the layer L outside D, m.
+    sigma: float = spec(0.5, lo=0.0, lo_open=True)
+    #: Spacing of the net X_L sampled from L (eps_bar), m.
+    eps_bar: float = spec(0.04, lo=0.0, lo_open=True)
+    #: The p of the p-norm balls (1, 2 or a large number for the max norm).
+    p_norm: float = spec(2.0, lo=1.0)
+    #: Prior Lipschitz bound L_h used to pick X_bar_safe before the fit, 1/m (checked after).
+    lipschitz_h: float = spec(2.0, lo=0.0, lo_open=True)
+    #: Look-ahead distance of the features, m (the same as the filter's).
+    lookahead_m: float = spec(0.05, lo=0.0, hi=1.0)
+    #: Hidden layer widths of the MLP (tanh).
+    hidden: tuple[int, ...] = (32, 32)
+    #: Input scale of the network, 1/m (features are multiplied by it): sharper h for larger.
+    feature_scale: float = spec(3.0, lo=0.0, lo_open=True)
+    #: Adam learning rate.
+    lr: float = spec(1e-2, lo=0.0, lo_open=True)
+    #: Full-batch epochs of the first fit, and of each refit from the previous parameters.
+    epochs: int = spec(600, lo=1)
+    refit_epochs: int = spec(300, lo=1)
+    #: Seed of the sampling and of the initial weights.
+    seed: int = spec(0, lo=0)
+    #: Held-out share of the expert episodes, for the report.
+    holdout: float = spec(0.2, lo=0.0, hi=0.9)
+    #: Aggregation: most recent runtime (state, action) pairs kept in X_RL.
+    window: int = spec(20000, lo=1)
+    #: Aggregation: a pair is near a constraint when its margin is in (0, near_m], m.
+    near_m: float = spec(0.3, lo=0.0, lo_open=True)
+    #: Aggregation: least cosine between the pair's feature velocity and the inward normal.
+    align_min: float = spec(0.5, lo=-1.0, hi=1.0)
+    #: Aggregation: the inward normal is grad h of the current learned h (``learned``, the
+    #: paper's rule) or of the violated-first true constraint (``constraint``).
+    align_with: Literal["learned", "constraint"] = "learned"
+    #: Aggregation: pairs with an agent closer than this to B are left out, m.
+    boundary_skip_m: float = spec(0.2, lo=0.0)
+    #: Aggregation: at most this many selected pairs per refit.
+    max_selected: int = spec(5000, lo=1)
+
+
+@dataclass(frozen=True)
 class CbfLayer:
     """The CBF-QP filter (``safety/cbf.py``) over the mission's analytic barriers."""
 
     layer: Literal["cbf"] = "cbf"
-    #: Which barrier: ``analytic`` (the geometric safe zone on look-ahead points).
-    barrier: Literal["analytic"] = "analytic"
+    #: Which barrier: ``analytic`` (the geometric safe zone on look-ahead points) or ``learned``
+    #: (the learned pairwise h of ``checkpoint`` for collision and connectivity, analytic rows
+    #: for obstacles and the boundary).
+    barrier: Literal["analytic", "learned"] = "analytic"
+    #: The learned CBF checkpoint (``flightlab cbf fit``), relative to the working directory.
+    checkpoint: str | None = None
     #: Distance of the look-ahead point ahead of each agent, m (see ``safety/barriers.py``).
     lookahead_m: float = spec(0.05, lo=0.0, lo_open=True, hi=1.0)
     #: The extended class-K function alpha: ``linear`` (gain h) or ``cubic`` (gain h^3).
@@ -346,9 +410,16 @@ class Mission:
     safety: Safety = Safety()
     sim: Sim = Sim()
     telemetry: Telemetry = Telemetry()
+    learned_cbf: LearnedCbf = LearnedCbf()
 
     def __post_init__(self) -> None:
         _check_geometry(self)
+        for k, layer in enumerate(self.safety.chain):
+            if isinstance(layer, CbfLayer) and layer.barrier == "learned" and not layer.checkpoint:
+                raise ConfigError(
+                    f"safety.chain[{k}].checkpoint",
+                    "a learned barrier needs a checkpoint (make one with 'flightlab cbf fit')",
+                )
 
     @property
     def n_agents(self) -> int:

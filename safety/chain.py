@@ -33,7 +33,15 @@ def build_layer(spec: LayerSpec, mission: Mission) -> SafetyLayer:
     if isinstance(spec, BoundsLayer):
         return Bounds(low, high)
     if isinstance(spec, CbfLayer):
-        barrier = LookaheadBarriers(mission, spec.lookahead_m)
+        if spec.barrier == "learned":
+            from flightlab.cbf import check_compatible
+            from safety.learned import LearnedBarriers, load_checkpoint
+
+            ckpt = load_checkpoint(str(spec.checkpoint))
+            check_compatible(ckpt, mission, spec, "safety.chain.checkpoint")
+            barrier = LearnedBarriers(mission, ckpt.model_numpy(), ckpt.lookahead_m)
+        else:
+            barrier = LookaheadBarriers(mission, spec.lookahead_m)
         alpha = class_k(spec.alpha, spec.alpha_gain)
         return CbfQpFilter(barrier, low, high, alpha, spec.slack_weight)
     if isinstance(spec, ShieldLayer):

@@ -1,0 +1,195 @@
+"""Fitting and refitting the learned CBF: from demonstrations P_dem, then with runtime data P_RL.
+
+This is what ``flightlab cbf fit`` and the training loop call; the mathematics lives in
+``safety/learned.py``.
+
+Example::
+
+    result = fit_from_demos(mission, load_demos("demos.npz"))
+    save(result, "runs/cbf/cbf.pt")
+    result2 = refit(load_checkpoint("runs/cbf/cbf.pt"), mission, states, actions)
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from flightlab.demos import Demos
+from flightlab.errors import ConfigError
+from flightlab.mission import CbfLayer, Mission
+from safety.cbf import class_k
+from safety.learned import (
+    Checkpoint,
+    Fit,
+    PairData,
+    expert_pairs,
+    fit_barrier,
+    save_checkpoint,
+    select_runtime_pairs,
+    validity_report,
+)
+
+
+def mission_alpha(mission: Mission) -> tuple[str, float]:
+    """The class-K function of the mission's CBF layer (the fit must use the filter's alpha)."""
+    for layer in mission.safety.chain:
+        if isinstance(layer, CbfLayer):
+            return layer.alpha, layer.alpha_gain
+    default = CbfLayer()
+    return default.alpha, default.alpha_gain
+
+
+def _alpha_torch(kind: str, gain: float):  # noqa: ANN202
+    return (lambda h: gain * h) if kind == "linear" else (lambda h: gain * h**3)
+
+
+@dataclass
+class CbfResult:
+    """A fit (or refit) with everything needed to save and report it."""
+
+    fit: Fit
+    mission: Mission
+    alpha: tuple[str, float]
+    dem: PairData
+    rl: PairData
+    report: dict
+    refits: list[dict]
+    heldout_states: np.ndarray
+    train_states: np.ndarray
+
+
+def _check_constraints(mission: Mission) -> None:
+    c = mission.constraints
+    if not (c.collision or c.connectivity):
+        raise ConfigError(
+            "constraints", "a learned CBF needs a collision or connectivity constraint to learn"
+        )
+    if mission.n_agents < 2:
+        raise ConfigError("agents", "a learned pairwise CBF needs at least two agents")
+
+
+def split_holdout(demos: Demos, share: float) -> np.ndarray:
+    """Mask of held-out pairs: the last ``share`` of each source's episodes."""
+    held = np.zeros(len(demos), bool)
+    for src in np.unique(demos.source):
+        eps = np.unique(demos.episode[demos.source == src])
+        k = int(round(share * len(eps)))
+        if k and len(eps) > 1:
+            held |= (demos.source == src) & np.isin(demos.episode, eps[-k:])
+    return held
+
+
+def fit_from_demos(mission: Mission, demos: Demos) -> CbfResult:
+    """The first fit, from the preliminary demonstrations P_dem only."""
+    _check_constraints(mission)
+    if demos.states.shape[1] != mission.n_agents:
+        raise ConfigError(
+            "--demos",
+            f"the demonstrations have {demos.states.shape[1]} agents, "
+            f"the mission {mission.n_agents}",
+        )
+    cfg = mission.learned_cbf
+    alpha = mission_alpha(mission)
+    held = split_holdout(demos, cfg.holdout)
+    dem = expert_pairs(demos.states[~held], demos.actions[~held], cfg.lookahead_m)
+    fit = fit_barrier(dem.z, dem.zdot, cfg, _alpha_torch(*alpha))
+    empty = PairData(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, int))
+    report = _report(fit, mission, alpha, demos.states[held], demos.states[~held])
+    refits = [{"fit": 0, "pairs_dem": len(dem.z), "pairs_rl": 0, "fit_s": fit.fit_s}]
+    return CbfResult(
+        fit, mission, alpha, dem, empty, report, refits, demos.states[held], demos.states[~held]
+    )
+
+
+def _report(
+    fit: Fit, mission: Mission, alpha: tuple[str, float], held: np.ndarray, train: np.ndarray
+) -> dict:
+    cfg = mission.learned_cbf
+    return validity_report(
+        fit, mission, cfg, class_k(*alpha), _alpha_torch(*alpha), held, train, seed=cfg.seed
+    )
+
+
+def refit(ckpt: Checkpoint, mission: Mission, states: np.ndarray, actions: np.ndarray) -> CbfResult:
+    """Aggregate runtime pairs into P_exp = P_dem u P_RL and refit from the previous parameters.
+
+    ``states`` ``(T, N, 3)`` and ``actions`` ``(T, N, 2)`` are X_RL (the most recent executed
+    pairs); P_RL is chosen from them by :func:`safety.learned.select_runtime_pairs` with the
+    checkpoint's h, and added to the P_RL the checkpoint already holds.
+    """
+    _check_constraints(mission)
+    cfg = mission.learned_cbf
+    alpha = ckpt.alpha
+    new, counts = select_runtime_pairs(states, actions, mission, ckpt.model_numpy(), cfg)
+    rl = PairData(
+        np.concatenate([ckpt.rl.z, new.z]),
+        np.concatenate([ckpt.rl.zdot, new.zdot]),
+        np.zeros(len(ckpt.rl.z) + len(new.z), int),
+    )
+    z = np.concatenate([ckpt.dem.z, rl.z])
+    zdot = np.concatenate([ckpt.dem.zdot, rl.zdot])
+    fit = fit_barrier(
+        z, zdot, cfg, _alpha_torch(*alpha), init=ckpt.net.state_dict(), epochs=cfg.refit_epochs
+    )
+    report = _report(fit, mission, alpha, ckpt.heldout_states, ckpt.train_states)
+    entry = {
+        "fit": len(ckpt.refits),
+        "pairs_dem": len(ckpt.dem.z),
+        "pairs_rl": len(rl.z),
+        "new_rl": len(new.z),
+        "fit_s": fit.fit_s,
+        **{f"select_{k}": v for k, v in counts.items()},
+    }
+    return CbfResult(
+        fit,
+        mission,
+        alpha,
+        ckpt.dem,
+        rl,
+        report,
+        ckpt.refits + [entry],
+        ckpt.heldout_states,
+        ckpt.train_states,
+    )
+
+
+def save(result: CbfResult, path: str | Path) -> Path:
+    """Write the checkpoint (and nothing else)."""
+    save_checkpoint(
+        str(path),
+        result.fit,
+        mission=result.mission,
+        cfg=result.mission.learned_cbf,
+        alpha=result.alpha,
+        dem=result.dem,
+        rl=result.rl,
+        report=result.report,
+        refits=result.refits,
+        heldout_states=result.heldout_states,
+        train_states=result.train_states,
+    )
+    return Path(path)
+
+
+def check_compatible(ckpt: Checkpoint, mission: Mission, layer: CbfLayer, source: str) -> None:
+    """A checkpoint may filter a mission only with the same constraints and alpha."""
+    c = mission.constraints
+    mine = (
+        c.collision.min_separation_m if c.collision else None,
+        c.connectivity.max_separation_m if c.connectivity else None,
+    )
+    if mine != (ckpt.min_separation_m, ckpt.max_separation_m):
+        raise ConfigError(
+            source,
+            f"the CBF was fitted for separations {ckpt.min_separation_m}/"
+            f"{ckpt.max_separation_m} m, the mission asks {mine[0]}/{mine[1]} m; refit it",
+        )
+    if (layer.alpha, layer.alpha_gain) != ckpt.alpha:
+        raise ConfigError(
+            source,
+            f"the CBF was fitted with alpha {ckpt.alpha}, the layer uses "
+            f"({layer.alpha!r}, {layer.alpha_gain}); set the layer's alpha to match",
+        )

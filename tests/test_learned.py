@@ -1,0 +1,214 @@
+"""The learned CBF: hinge terms, sets, selection rule, gradients, a toy problem, checkpoints."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+from scipy.spatial import cKDTree
+
+from flightlab.mission import LearnedCbf
+from safety.learned import (
+    BarrierNet,
+    LearnedBarriers,
+    NumpyBarrier,
+    Sets,
+    _grid_thin,
+    build_sets,
+    fit_barrier,
+    hinge_terms,
+    pair_feature_velocity,
+    pair_features,
+    pair_jacobian,
+    sample_layer,
+    select_runtime_pairs,
+)
+from tests.conftest import make_mission
+
+CFG = LearnedCbf()
+
+
+def constant_net(value: float) -> BarrierNet:
+    net = BarrierNet(2, (4,), 1.0, symmetric=False)
+    with torch.no_grad():
+        for p in net.parameters():
+            p.zero_()
+        net.mlp[-1].bias.fill_(value)
+    return net
+
+
+def one_unit_net(w1, b1, w2, b2) -> BarrierNet:
+    """h(z) = w2 tanh(w1 . z + b1) + b2."""
+    net = BarrierNet(2, (1,), 1.0, symmetric=False)
+    with torch.no_grad():
+        net.mlp[0].weight.copy_(torch.tensor([w1], dtype=torch.float32))
+        net.mlp[0].bias.fill_(b1)
+        net.mlp[2].weight.fill_(w2)
+        net.mlp[2].bias.fill_(b2)
+    return net
+
+
+def sets_of(z_safe, z_layer, z_exp, zdot):
+    z_all = np.concatenate([z_safe, z_exp])
+    mask = np.concatenate([np.ones(len(z_safe), bool), np.zeros(len(z_exp), bool)])
+    zdot_all = np.concatenate([np.zeros_like(z_safe), zdot])
+    return Sets(z_all, zdot_all, z_layer, mask, 0)
+
+
+def test_hinge_terms_of_a_constant_barrier():
+    cfg = dataclasses.replace(CFG, gamma_safe=0.1, gamma_unsafe=0.05, gamma_exp=0.3)
+    net = constant_net(0.02)  # h = 0.02 everywhere, grad h = 0
+    sets = sets_of(np.zeros((3, 2)), np.ones((5, 2)), np.zeros((0, 2)), np.zeros((0, 2)))
+    t = hinge_terms(net, sets, cfg, lambda h: 2.0 * h)
+    assert float(t["T_s"].detach()) == pytest.approx(0.1 - 0.02)
+    assert float(t["T_u"].detach()) == pytest.approx(0.05 + 0.02)
+    # T_e over all of P_exp (here the 3 safe points): max(0.3 - (0 + 2 * 0.02), 0)
+    assert float(t["T_e"].detach()) == pytest.approx(0.3 - 0.04)
+    assert float(t["theta2"].detach()) == pytest.approx(0.02**2)
+
+
+def test_hinge_terms_by_hand_with_a_gradient():
+    cfg = dataclasses.replace(CFG, gamma_safe=0.5, gamma_unsafe=0.2, gamma_exp=1.0)
+    net = one_unit_net([1.0, 0.0], 0.0, 1.0, 0.0)  # h = tanh(z_x), dh/dz = (1 - tanh^2, 0)
+    zs = np.array([[0.2, 0.0], [2.0, 0.0]])
+    zl = np.array([[-1.0, 0.0], [0.1, 3.0]])
+    ze = np.array([[0.3, 0.0]])
+    zd = np.array([[0.5, 7.0]])
+    sets = Sets(
+        np.concatenate([zs, ze]),
+        np.concatenate([np.zeros((2, 2)), zd]),
+        zl,
+        np.array([True, True, False]),
+        0,
+    )
+    t = hinge_terms(net, sets, cfg, lambda h: 2.0 * h)
+    th = np.tanh
+    t_s = np.mean([max(0.5 - th(0.2), 0), max(0.5 - th(2.0), 0)])
+    t_u = np.mean([max(0.2 + th(-1.0), 0), max(0.2 + th(0.1), 0)])
+    q = [2 * th(0.2), 2 * th(2.0), (1 - th(0.3) ** 2) * 0.5 + 2 * th(0.3)]
+    t_e = np.mean([max(1.0 - v, 0) for v in q])
+    assert float(t["T_s"].detach()) == pytest.approx(t_s, rel=1e-5)
+    assert float(t["T_u"].detach()) == pytest.approx(t_u, rel=1e-5)
+    assert float(t["T_e"].detach()) == pytest.approx(t_e, rel=1e-5)
+
+
+def test_layer_samples_lie_in_the_layer_and_form_a_net():
+    rng = np.random.default_rng(0)
+    z = rng.uniform(-1, 1, (300, 2))
+    cfg = dataclasses.replace(CFG, eps=0.1, sigma=0.2, eps_bar=0.05)
+    layer, n_cand = sample_layer(z, cfg, rng)
+    d, _ = cKDTree(z).query(layer)
+    assert np.all(d > cfg.eps) and np.all(d <= cfg.eps + cfg.sigma + 1e-9)
+    assert n_cand > len(layer) > 50
+    pts = rng.uniform(-2, 2, (5000, 2))
+    kept = _grid_thin(pts, 0.05)
+    dk, _ = cKDTree(kept).query(pts)
+    assert dk.max() <= 0.05 + 1e-12  # every point is covered by a kept one
+    assert len(kept) < len(pts)
+
+
+def test_safe_bar_keeps_expert_points_far_from_the_layer():
+    rng = np.random.default_rng(1)
+    z = rng.uniform(-1, 1, (200, 2))
+    cfg = dataclasses.replace(CFG, gamma_safe=0.05, gamma_unsafe=0.05, lipschitz_h=0.8)
+    sets = build_sets(z, np.zeros_like(z), cfg, rng)
+    d, _ = cKDTree(sets.z_layer).query(z)
+    r = (cfg.gamma_safe + cfg.gamma_unsafe) / cfg.lipschitz_h
+    np.testing.assert_array_equal(sets.safe_mask, d >= r)
+    assert 0 < sets.safe_mask.sum() < len(z)
+
+
+def test_numpy_barrier_matches_autograd_and_finite_differences():
+    torch.manual_seed(0)
+    net = BarrierNet(2, (16, 16), 3.0)
+    nb = NumpyBarrier(net)
+    z = np.random.default_rng(2).normal(size=(20, 2))
+    h, g = nb(z)
+    zt = torch.tensor(z, dtype=torch.float32, requires_grad=True)
+    ht = net(zt)
+    (gt,) = torch.autograd.grad(ht.sum(), zt)
+    np.testing.assert_allclose(h, ht.detach().numpy(), atol=1e-5)
+    np.testing.assert_allclose(g, gt.numpy(), atol=1e-5)
+    eps = 1e-6
+    fd = np.stack([(nb(z + eps * e)[0] - nb(z - eps * e)[0]) / (2 * eps) for e in np.eye(2)], 1)
+    np.testing.assert_allclose(g, fd, atol=1e-6)
+    np.testing.assert_allclose(nb(-z)[0], h, atol=1e-12)  # symmetric in the pair's order
+
+
+def test_learned_barrier_rows_and_state_gradient():
+    m = make_mission("swap4")
+    torch.manual_seed(1)
+    b = LearnedBarriers(m, NumpyBarrier(BarrierNet(2, (8,), 2.0)), 0.05)
+    assert b.n_rows == 6 + 16  # 6 learned pairs, 4 walls x 4 agents
+    x = m.starts + np.random.default_rng(3).normal(0, 0.2, (4, 3))
+    h, dh = b.evaluate(x)
+    eps = 1e-6
+    for i in range(4):
+        for k in range(3):
+            xp, xm = x.copy(), x.copy()
+            xp[i, k] += eps
+            xm[i, k] -= eps
+            np.testing.assert_allclose(
+                dh[:, i, k], (b.evaluate(xp)[0] - b.evaluate(xm)[0]) / (2 * eps), atol=1e-6
+            )
+    assert np.all((np.abs(dh).sum(-1) > 0) <= b.pattern)
+
+
+def test_feature_velocity_is_the_jacobian_times_the_dynamics():
+    from flightlab import dynamics
+
+    rng = np.random.default_rng(4)
+    x = rng.normal(size=(3, 3))
+    u = rng.normal(size=(3, 2))
+    zdot = pair_feature_velocity(x, u, 0.07)
+    jac = pair_jacobian(x, 0.07)
+    np.testing.assert_allclose(zdot, np.einsum("pkna,na->pk", jac, dynamics.xdot(x, u)), atol=1e-12)
+    dt = 1e-7
+    fd = (pair_features(dynamics.step(x, u, dt), 0.07) - pair_features(x, 0.07)) / dt
+    np.testing.assert_allclose(zdot, fd, atol=1e-5)
+
+
+def test_selection_rule():
+    m = make_mission("connectivity")  # d_min 0.3, d_max 1.5; B = [-2, 2]^2
+    cfg = dataclasses.replace(
+        m.learned_cbf, near_m=0.3, align_min=0.5, boundary_skip_m=0.2, align_with="constraint"
+    )
+    model = NumpyBarrier(BarrierNet(2, (4,), 1.0))
+    states = np.array(
+        [
+            [[0.0, 0.0, np.pi], [0.5, 0.0, 0.0]],  # 0.5 apart: margin 0.2 to d_min, moving apart
+            [[0.0, 0.0, 0.0], [0.5, 0.0, np.pi]],  # same place, moving together
+            [[0.0, 0.0, np.pi], [0.9, 0.0, 0.0]],  # margin 0.6: far from every boundary
+            [[1.4, 0.0, np.pi], [1.9, 0.0, 0.0]],  # near d_min, but agent 1 is 0.1 m from B
+            [[0.0, 0.0, np.pi], [0.35, 0.0, 0.0]],  # margin 0.05 < eps + 2 l: too close to keep
+            [[0.0, 0.0, 0.0], [1.25, 0.0, np.pi]],  # margin 0.25 to d_max, moving together
+        ]
+    )
+    actions = np.tile([[0.3, 0.0]], (6, 2, 1))
+    data, counts = select_runtime_pairs(states, actions, m, model, cfg)
+    assert sorted(data.group.tolist()) == [0, 5]
+    assert counts["selected"] == 2 and counts["near"] == 4
+
+
+def test_toy_disk_with_single_integrator():
+    """Known barrier: stay inside the unit disk, x' = u. Demonstrations inside r <= 0.9 moving
+    towards the centre; the fitted h must recover the disk (false-safe rate bounded)."""
+    rng = np.random.default_rng(5)
+    r = 0.9 * np.sqrt(rng.uniform(0, 1, 1500))
+    a = rng.uniform(0, 2 * np.pi, 1500)
+    x = np.stack([r * np.cos(a), r * np.sin(a)], 1)
+    u = -0.5 * x  # f = 0, g = I: the feature velocity is u
+    cfg = dataclasses.replace(
+        CFG, eps=0.1, sigma=0.4, eps_bar=0.05, feature_scale=1.5, epochs=400, gamma_exp=0.01
+    )
+    fit = fit_barrier(x, u, cfg, lambda h: 2.0 * h)
+    h = fit.model_numpy()
+    grid = rng.uniform(-2, 2, (40000, 2))
+    hv = h(grid)[0]
+    outside = np.linalg.norm(grid, axis=1) > 1.0
+    false_safe = np.sum((hv >= 0) & outside) / max(1, np.sum(hv >= 0))
+    inside = np.linalg.norm(grid, axis=1) < 0.8
+    assert false_safe < 0.05, false_safe
+    assert np.mean(hv[inside] >= 0) > 0.9  # and it is not vacuous: the demonstrated disk is safe
