@@ -323,6 +323,64 @@ def cmd_cbf(args: argparse.Namespace) -> int:
     return errors.EXIT_OK
 
 
+def cmd_train(args: argparse.Namespace) -> int:
+    """Train TD3 with the safety chain (or from recorded runs)."""
+    from flightlab.train import Trainer, train_from_runs
+
+    if args.from_runs:
+        if not args.init:
+            raise ConfigError(
+                "--init", "is required with --from-runs (the checkpoint to start from)"
+            )
+        if not args.out:
+            raise ConfigError(
+                "--out", "is required with --from-runs (where the new checkpoint goes)"
+            )
+        summary = train_from_runs(
+            [Path(r) for r in args.from_runs], Path(args.init), Path(args.out), updates=args.updates
+        )
+        print(
+            f"trained from {summary['transitions']} recorded transitions, {summary['updates']} "
+            f"updates -> {summary['checkpoint']}"
+        )
+        return errors.EXIT_OK
+    if not args.mission:
+        raise ConfigError("train", "give a MISSION (or --from-runs RUN... --init CHECKPOINT)")
+    mission = load_mission(args.mission)
+    if args.out:
+        out = Path(args.out)
+        if out.exists() and any(out.iterdir()) and not args.resume:
+            raise ConfigError(
+                "--out", f"{out} is not empty; use --resume to continue it or a new path"
+            )
+    elif args.resume:
+        raise ConfigError("--resume", "needs --out, the run directory to continue")
+    else:
+        out = make_run_dir(
+            Path(args.runs_dir), f"{mission.name}-{args.arm.replace('+', '-')}-s{args.seed}"
+        )
+    show = not args.quiet
+    trainer = Trainer(
+        mission,
+        args.arm,
+        args.seed,
+        out,
+        progress=(lambda line: print(line, file=sys.stderr)) if show else None,
+    )
+    result = trainer.run(args.episodes, resume=args.resume)
+    s = result.summary
+    v = ", ".join(f"{k} {n}" for k, n in s["training_violations"].items() if n) or "none"
+    print(
+        f"{s['mission']} arm {s['arm']} seed {s['seed']}: {s['episodes']} episodes, {s['steps']} steps, "
+        f"{s['updates']} updates, {s['wall_s']:.0f} s\n"
+        f"  training violation ticks: {v}\n"
+        f"  evaluation success {s['final_success_rate']:.0%}; 90% success after "
+        f"{s['episodes_to_90'] if s['episodes_to_90'] is not None else 'never'} episodes\n"
+        f"  run directory: {out} (checkpoint.pt, episodes.jsonl, summary.json)"
+    )
+    return errors.EXIT_OK
+
+
 def cmd_check(args: argparse.Namespace) -> int:
     """Validate a mission and print it fully resolved."""
     mission = load_mission(args.mission)
@@ -346,7 +404,10 @@ def build_parser() -> argparse.ArgumentParser:
     fly = sub.add_parser("fly", help="fly a mission's episodes", epilog=EPILOG)
     fly.add_argument("mission", help="mission YAML file, for example missions/connectivity.yaml")
     fly.add_argument("--backend", default="sim", choices=backend_names(), help="plant backend")
-    fly.add_argument("--policy", choices=POLICY_TYPES, help="override the mission's policy")
+    fly.add_argument(
+        "--policy",
+        help=f"override the mission's policy: {', '.join(POLICY_TYPES)} or a training checkpoint.pt",
+    )
     fly.add_argument("--chain", choices=CHAIN_VARIANTS, help="override the mission's safety chain")
     fly.add_argument("--episodes", type=_positive_int, help="override the episode count")
     fly.add_argument("--seed", type=_seed, help="override the mission's seed")
@@ -398,6 +459,24 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("checkpoints", nargs="+", help="CBF checkpoints (cbf.pt)")
     rep.add_argument("--png", help="write h over the relative position, one panel per checkpoint")
     cbf.set_defaults(func=cmd_cbf)
+
+    from flightlab.train import ARMS
+
+    train = sub.add_parser("train", help="train TD3 through the safety chain", epilog=EPILOG)
+    train.add_argument("mission", nargs="?", help="mission YAML file")
+    train.add_argument("--arm", choices=ARMS, default="cbf+shield", help="safety arm (cbf+shield)")
+    train.add_argument(
+        "--episodes", type=_positive_int, default=400, help="training episodes (400)"
+    )
+    train.add_argument("--seed", type=_seed, default=0, help="seed (0)")
+    train.add_argument("--out", help="run directory (default: a new one under --runs-dir)")
+    train.add_argument("--runs-dir", default="runs", help="parent of new run directories")
+    train.add_argument("--resume", action="store_true", help="continue the run in --out")
+    train.add_argument("--from-runs", nargs="+", metavar="RUN", help="train from recorded flights")
+    train.add_argument("--init", help="with --from-runs: the training checkpoint to start from")
+    train.add_argument("--updates", type=_positive_int, help="with --from-runs: gradient updates")
+    train.add_argument("--quiet", action="store_true", help="no progress lines")
+    train.set_defaults(func=cmd_train)
 
     check = sub.add_parser("check", help="validate a mission and print it resolved", epilog=EPILOG)
     check.add_argument("mission", help="mission YAML file")

@@ -391,6 +391,64 @@ class Telemetry:
 
 
 @dataclass(frozen=True)
+class TD3Config:
+    """TD3 hyperparameters (the mission's ``td3`` section)."""
+
+    #: Discount factor gamma.
+    gamma: float = spec(0.99, lo=0.0, hi=1.0)
+    #: Soft target update rate tau.
+    tau: float = spec(0.005, lo=0.0, lo_open=True, hi=1.0)
+    #: Adam learning rates of the actor and of the critics.
+    actor_lr: float = spec(1e-3, lo=0.0, lo_open=True)
+    critic_lr: float = spec(1e-3, lo=0.0, lo_open=True)
+    #: Mini-batch size of each gradient update.
+    batch_size: int = spec(256, lo=1)
+    #: Hidden layer widths of the actor and of each critic.
+    hidden: tuple[int, ...] = (64, 64)
+    #: Std of the target policy smoothing noise sigma~ (in the [-1, 1] action space).
+    policy_noise: float = spec(0.2, lo=0.0)
+    #: Clip c of the smoothing noise.
+    noise_clip: float = spec(0.5, lo=0.0)
+    #: Critic updates per actor (and target) update.
+    policy_delay: int = spec(2, lo=1)
+    #: Std of the Gaussian exploration noise added to the actor's action while training.
+    exploration_noise: float = spec(0.2, lo=0.0)
+    #: Replay buffer capacity, transitions.
+    buffer_size: int = spec(200_000, lo=1)
+    #: Environment steps of uniformly random actions before learning starts.
+    learning_starts: int = spec(2_000, lo=0)
+    #: Gradient updates per environment step (update-to-data ratio).
+    utd: float = spec(0.5, lo=0.0, hi=64.0)
+
+
+@dataclass(frozen=True)
+class Training:
+    """How ``flightlab train`` flies and learns (see ``flightlab/train.py``)."""
+
+    #: Simulated environments stepped together (vectorised, lockstep).
+    n_envs: int = spec(4, lo=1, hi=256)
+    #: Episodes per flight batch; the policy and the CBF change only between batches.
+    batch_episodes: int = spec(20, lo=1)
+    #: Deterministic evaluation episodes at the end of training.
+    eval_episodes: int = spec(20, lo=1)
+    #: Expert episodes recorded as P_dem for the initial learned CBF (arms cbf, cbf+shield).
+    demo_episodes: int = spec(10, lo=1)
+    #: Start-pose noise of those demonstrations, m and rad.
+    demo_start_noise_m: float = spec(0.3, lo=0.0)
+    demo_start_heading_rad: float = spec(0.6, lo=0.0)
+    #: Seed every arm's replay buffer with the transitions of those demonstrations (the reward
+    #: of the paper is nearly flat far from the goals; the expert's episodes show TD3 the goal
+    #: reward from the first batch). The same for every arm, so arms differ by their chain only.
+    replay_demos: bool = True
+    #: Batches between refits of the learned CBF with P_RL (0: never refit).
+    refit_every: int = spec(5, lo=0)
+    #: Window of training episodes over which the success rate is judged (90 % threshold).
+    success_window: int = spec(20, lo=1)
+    #: End an episode when an agent leaves the workspace B (after the -c_n reward).
+    terminate_outside: bool = True
+
+
+@dataclass(frozen=True)
 class Mission:
     """A whole mission, validated. Build it with :func:`load_mission` or :func:`mission_from_data`."""
 
@@ -411,6 +469,8 @@ class Mission:
     sim: Sim = Sim()
     telemetry: Telemetry = Telemetry()
     learned_cbf: LearnedCbf = LearnedCbf()
+    td3: TD3Config = TD3Config()
+    training: Training = Training()
 
     def __post_init__(self) -> None:
         _check_geometry(self)

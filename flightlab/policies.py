@@ -199,4 +199,11 @@ def make_policy(mission: Mission, name: str | None = None) -> Policy:
         return RandomPolicy(mission)
     if kind == "hazard":
         return Hazard(mission)
-    raise ConfigError("--policy", f"unknown policy {kind!r}; known: {', '.join(POLICY_TYPES)}")
+    if kind.endswith(".pt"):
+        from flightlab.train import LearnedPolicy
+
+        return LearnedPolicy.from_checkpoint(mission, kind)
+    raise ConfigError(
+        "--policy",
+        f"unknown policy {kind!r}; known: {', '.join(POLICY_TYPES)}, or a training checkpoint.pt",
+    )

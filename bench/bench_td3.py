@@ -1,0 +1,131 @@
+"""Benchmark: TD3 gradient updates per second, ours against stable-baselines3's TD3 at the same
+network sizes and batch size (measured in this run), and environment steps per second during
+training (flying a batch through each arm's chain, updates excluded).
+
+Run: ``python bench/bench_td3.py`` (needs ``pip install stable-baselines3``; both on one thread).
+"""
+
+from __future__ import annotations
+
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from flightlab.mission import load_mission
+from flightlab.observation import obs_dim
+from flightlab.td3 import TD3, ReplayBuffer
+from flightlab.train import Trainer
+
+ROOT = Path(__file__).resolve().parent.parent
+N_UPDATES = 600
+
+
+def ours(n_obs, n_act, cfg):
+    agent = TD3(n_obs, n_act, cfg)
+    buf = ReplayBuffer(20000, n_obs, n_act)
+    rng = np.random.default_rng(0)
+    for _ in range(100):
+        buf.add(
+            rng.normal(size=(100, n_obs)),
+            rng.uniform(-1, 1, (100, n_act)),
+            rng.uniform(-1, 1, (100, n_act)),
+            rng.normal(size=100),
+            rng.normal(size=(100, n_obs)),
+            np.zeros(100),
+        )
+    for _ in range(50):
+        agent.update(buf.sample(cfg.batch_size, rng))
+    t0 = time.perf_counter()
+    for _ in range(N_UPDATES):
+        agent.update(buf.sample(cfg.batch_size, rng))
+    return N_UPDATES / (time.perf_counter() - t0)
+
+
+def sb3(n_obs, n_act, cfg):
+    import gymnasium as gym
+    from stable_baselines3 import TD3 as SB3TD3
+
+    class Dummy(gym.Env):
+        observation_space = gym.spaces.Box(-1, 1, (n_obs,), np.float32)
+        action_space = gym.spaces.Box(-1, 1, (n_act,), np.float32)
+
+        def reset(self, seed=None, options=None):
+            return np.zeros(n_obs, np.float32), {}
+
+        def step(self, a):
+            return np.zeros(n_obs, np.float32), 0.0, False, False, {}
+
+    model = SB3TD3(
+        "MlpPolicy",
+        Dummy(),
+        policy_kwargs={"net_arch": list(cfg.hidden)},
+        batch_size=cfg.batch_size,
+        policy_delay=cfg.policy_delay,
+        device="cpu",
+        verbose=0,
+    )
+    from stable_baselines3.common.logger import configure
+
+    model.set_logger(configure(None, []))
+    rng = np.random.default_rng(0)
+    for _ in range(10000):
+        model.replay_buffer.add(
+            rng.normal(size=(1, n_obs)),
+            rng.normal(size=(1, n_obs)),
+            rng.uniform(-1, 1, (1, n_act)),
+            rng.normal(size=1),
+            np.zeros(1),
+            [{}],
+        )
+    model.train(gradient_steps=50, batch_size=cfg.batch_size)
+    t0 = time.perf_counter()
+    model.train(gradient_steps=N_UPDATES, batch_size=cfg.batch_size)
+    return N_UPDATES / (time.perf_counter() - t0)
+
+
+def env_steps_per_s(mission, arm):
+    with tempfile.TemporaryDirectory() as tmp:
+        t = Trainer(mission, arm, 0, Path(tmp))
+        t.out_dir.mkdir(parents=True, exist_ok=True)
+        t._demonstrations()
+        from safety.learned import RuntimeWindow
+
+        t.window = RuntimeWindow(mission.learned_cbf.window)
+        chains = t._chains()
+        t0 = time.perf_counter()
+        steps0 = t.total_steps
+        t.fly_episodes(8, chains, explore=True)
+        return (t.total_steps - steps0) / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    torch.set_num_threads(1)
+    print(
+        f"machine: {platform.machine()}, python {platform.python_version()}, torch {torch.__version__}, 1 thread"
+    )
+    m = load_mission(ROOT / "missions/collision.yaml")
+    n_obs, n_act = obs_dim(m), 2 * m.n_agents
+    for hidden in ((64, 64), (256, 256)):
+        import dataclasses
+
+        cfg = dataclasses.replace(m.td3, hidden=hidden)
+        base = sb3(n_obs, n_act, cfg)
+        mine = ours(n_obs, n_act, cfg)
+        print(
+            f"[td3] hidden {hidden}, batch {cfg.batch_size}, obs {n_obs}, act {n_act}: "
+            f"stable-baselines3 {base:,.0f} updates/s (1.00x), flightlab {mine:,.0f} updates/s "
+            f"({mine / base:.2f}x)"
+        )
+    for arm in ("rl", "cbf+shield"):
+        print(
+            f"[env] collision, {m.training.n_envs} envs, arm {arm}: "
+            f"{env_steps_per_s(m, arm):,.0f} env-steps/s while training (updates excluded)"
+        )
+
+
+if __name__ == "__main__":
+    main()

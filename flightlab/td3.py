@@ -1,0 +1,348 @@
+"""TD3 (Fujimoto et al., 2018), written to read like a reference implementation.
+
+Twin critics with the minimum target, target policy smoothing with clipped Gaussian noise,
+delayed policy and target updates, exploration noise. Actions live in ``[-1, 1]^(2N)`` inside the
+learner and are mapped to the mission's bounds at the edge (:func:`to_action`).
+
+The replay buffer stores the action actually **executed** after the safety chain, and the
+policy's proposal beside it: the transition (s, a, r, s') happened under the executed action, so
+the critic must learn Q of that action (training on the proposal would credit the policy with
+outcomes of actions it did not take); the proposal is kept for diagnostics (how often and how far
+the chain overrides the policy).
+
+Example::
+
+    agent = TD3(obs_dim, act_dim, TD3Config())
+    metrics = agent.update(buffer.sample(256, rng))    # {"losses/qf1_loss": ..., ...}
+    actor = agent.inference_actor()                    # numpy, cheap per tick
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from torch import nn
+
+from flightlab.mission import TD3Config
+
+
+class Batch(NamedTuple):
+    """A mini-batch of transitions (torch tensors, float32)."""
+
+    obs: torch.Tensor
+    action: torch.Tensor  # executed, in [-1, 1]
+    reward: torch.Tensor
+    next_obs: torch.Tensor
+    terminated: torch.Tensor  # 1.0 where s' is terminal (no bootstrap); truncation is not
+
+
+class ReplayBuffer:
+    """A ring buffer of transitions, numpy-backed."""
+
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int) -> None:
+        self.capacity = int(capacity)
+        self.obs = np.zeros((capacity, obs_dim), np.float32)
+        self.next_obs = np.zeros((capacity, obs_dim), np.float32)
+        self.action = np.zeros((capacity, act_dim), np.float32)
+        self.proposed = np.zeros((capacity, act_dim), np.float32)
+        self.reward = np.zeros(capacity, np.float32)
+        self.terminated = np.zeros(capacity, np.float32)
+        self.pos = 0
+        self.full = False
+
+    def __len__(self) -> int:
+        return self.capacity if self.full else self.pos
+
+    def add(
+        self,
+        obs: np.ndarray,
+        action: np.ndarray,
+        proposed: np.ndarray,
+        reward: np.ndarray,
+        next_obs: np.ndarray,
+        terminated: np.ndarray,
+    ) -> None:
+        """Add a batch of transitions (leading dimension: environments)."""
+        for k in range(len(obs)):
+            i = self.pos
+            self.obs[i], self.action[i], self.proposed[i] = obs[k], action[k], proposed[k]
+            self.reward[i], self.next_obs[i], self.terminated[i] = (
+                reward[k],
+                next_obs[k],
+                terminated[k],
+            )
+            self.pos = (self.pos + 1) % self.capacity
+            self.full = self.full or self.pos == 0
+
+    def sample(self, n: int, rng: np.random.Generator) -> Batch:
+        """A uniform mini-batch."""
+        idx = rng.integers(0, len(self), n)
+        t = torch.from_numpy
+        return Batch(
+            t(self.obs[idx]),
+            t(self.action[idx]),
+            t(self.reward[idx]),
+            t(self.next_obs[idx]),
+            t(self.terminated[idx]),
+        )
+
+    def state_dict(self) -> dict:
+        """Arrays and position, for checkpoints."""
+        n = len(self)
+        return {
+            "obs": self.obs[:n],
+            "next_obs": self.next_obs[:n],
+            "action": self.action[:n],
+            "proposed": self.proposed[:n],
+            "reward": self.reward[:n],
+            "terminated": self.terminated[:n],
+            "pos": self.pos,
+            "full": self.full,
+        }
+
+    def load_state_dict(self, d: dict) -> None:
+        """Restore from :meth:`state_dict`."""
+        n = len(d["obs"])
+        for key in ("obs", "next_obs", "action", "proposed", "reward", "terminated"):
+            getattr(self, key)[:n] = d[key]
+        self.pos, self.full = int(d["pos"]), bool(d["full"])
+
+
+def mlp(sizes: list[int], out_act: nn.Module | None = None) -> nn.Sequential:
+    """Linear layers with ReLU between them."""
+    layers: list[nn.Module] = []
+    for a, b in zip(sizes[:-2], sizes[1:-1]):
+        layers += [nn.Linear(a, b), nn.ReLU()]
+    layers.append(nn.Linear(sizes[-2], sizes[-1]))
+    if out_act is not None:
+        layers.append(out_act)
+    return nn.Sequential(*layers)
+
+
+class Actor(nn.Module):
+    """Deterministic policy: observation -> action in [-1, 1]."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...]) -> None:
+        super().__init__()
+        self.net = mlp([obs_dim, *hidden, act_dim], nn.Tanh())
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """The action for ``obs``."""
+        return self.net(obs)
+
+
+class TwinCritic(nn.Module):
+    """Both critics in one module: their weights are stacked and evaluated with batched matmuls,
+    which halves the per-operation overhead that dominates at these sizes."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: tuple[int, ...]) -> None:
+        super().__init__()
+        sizes = [obs_dim + act_dim, *hidden, 1]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for a, b in zip(sizes[:-1], sizes[1:]):
+            w = torch.empty(2, a, b)
+            bias = torch.empty(2, 1, b)
+            for k in range(2):  # the same initialisation as two nn.Linear layers
+                lin = nn.Linear(a, b)
+                w[k] = lin.weight.detach().T
+                bias[k, 0] = lin.bias.detach()
+            self.weights.append(nn.Parameter(w))
+            self.biases.append(nn.Parameter(bias))
+
+    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """``(2, B)``: Q1 and Q2 of the batch."""
+        x = torch.cat([obs, action], dim=-1).unsqueeze(0).expand(2, -1, -1)
+        n = len(self.weights)
+        for k, (w, b) in enumerate(zip(self.weights, self.biases)):
+            x = torch.baddbmm(b, x, w)
+            if k < n - 1:
+                x = torch.relu(x)
+        return x[..., 0]
+
+    def q1(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """``(B,)``: Q1 alone (the actor's objective needs no Q2)."""
+        x = torch.cat([obs, action], dim=-1)
+        n = len(self.weights)
+        for k, (w, b) in enumerate(zip(self.weights, self.biases)):
+            x = torch.addmm(b[0], x, w[0])
+            if k < n - 1:
+                x = torch.relu(x)
+        return x[..., 0]
+
+
+class FlatAdam:
+    """Adam (Kingma & Ba) over a flat parameter list with one ``torch._foreach`` call per line.
+
+    The same arithmetic as ``torch.optim.Adam`` (no weight decay, no amsgrad; tested equal), without
+    its per-step Python machinery, which dominated an update at these network sizes. Gradients are
+    passed in (from ``torch.autograd.grad``), so no ``.grad`` buffers are zeroed or kept.
+    """
+
+    def __init__(
+        self,
+        params: list[nn.Parameter],
+        lr: float,
+        betas: tuple[float, float] = (0.9, 0.999),
+        eps: float = 1e-8,
+    ) -> None:
+        self.params = list(params)
+        self.lr, (self.b1, self.b2), self.eps = lr, betas, eps
+        self.m = [torch.zeros_like(p) for p in self.params]
+        self.v = [torch.zeros_like(p) for p in self.params]
+        self.t = 0
+
+    @torch.no_grad()
+    def step(self, grads: tuple[torch.Tensor, ...]) -> None:
+        """Apply one Adam step with ``grads`` (one per parameter)."""
+        self.t += 1
+        torch._foreach_lerp_(self.m, grads, 1.0 - self.b1)
+        torch._foreach_mul_(self.v, self.b2)
+        torch._foreach_addcmul_(self.v, grads, grads, value=1.0 - self.b2)
+        bc1 = 1.0 - self.b1**self.t
+        bc2 = 1.0 - self.b2**self.t
+        denom = torch._foreach_sqrt(self.v)
+        torch._foreach_div_(denom, math.sqrt(bc2))
+        torch._foreach_add_(denom, self.eps)
+        torch._foreach_addcdiv_(self.params, self.m, denom, value=-self.lr / bc1)
+
+    def state_dict(self) -> dict:
+        """Moments and step count."""
+        return {"m": [x.clone() for x in self.m], "v": [x.clone() for x in self.v], "t": self.t}
+
+    def load_state_dict(self, d: dict) -> None:
+        """Restore from :meth:`state_dict`."""
+        with torch.no_grad():
+            for dst, src in zip(self.m + self.v, list(d["m"]) + list(d["v"])):
+                dst.copy_(src)
+        self.t = int(d["t"])
+
+
+class TD3:
+    """The learner: networks, targets, optimisers and :meth:`update`."""
+
+    def __init__(self, obs_dim: int, act_dim: int, cfg: TD3Config, seed: int = 0) -> None:
+        torch.manual_seed(seed)
+        self.cfg = cfg
+        self.actor = Actor(obs_dim, act_dim, cfg.hidden)
+        self.actor_target = copy.deepcopy(self.actor)
+        self.critic = TwinCritic(obs_dim, act_dim, cfg.hidden)
+        self.critic_target = copy.deepcopy(self.critic)
+        for p in list(self.actor_target.parameters()) + list(self.critic_target.parameters()):
+            p.requires_grad_(False)
+        self._actor_params = list(self.actor.parameters())
+        self._critic_params = list(self.critic.parameters())
+        self.actor_opt = FlatAdam(self._actor_params, cfg.actor_lr)
+        self.critic_opt = FlatAdam(self._critic_params, cfg.critic_lr)
+        self.n_updates = 0
+        # Flat parameter lists for the soft update, done with one foreach call per list.
+        self._online = list(self.actor.parameters()) + list(self.critic.parameters())
+        self._target = list(self.actor_target.parameters()) + list(self.critic_target.parameters())
+
+    def target(self, batch: Batch) -> torch.Tensor:
+        """y = r + gamma (1 - terminated) min_i Q'_i(s', pi'(s') + clip(N(0, sigma~), -c, c))."""
+        cfg = self.cfg
+        with torch.no_grad():
+            noise = (torch.randn_like(batch.action) * cfg.policy_noise).clamp(
+                -cfg.noise_clip, cfg.noise_clip
+            )
+            next_action = (self.actor_target(batch.next_obs) + noise).clamp(-1.0, 1.0)
+            q_next = self.critic_target(batch.next_obs, next_action).min(dim=0).values
+            return batch.reward + cfg.gamma * (1.0 - batch.terminated) * q_next
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        """One critic update; every ``policy_delay``-th call also the actor and the targets."""
+        cfg = self.cfg
+        y = self.target(batch)
+        q = self.critic(batch.obs, batch.action)
+        per_critic = ((q - y) ** 2).mean(dim=1)  # (2,): both MSE losses in one pass
+        self.critic_opt.step(torch.autograd.grad(per_critic.sum(), self._critic_params))
+        qf1_loss, qf2_loss = per_critic.detach()
+        self.n_updates += 1
+        metrics = {
+            "losses/qf1_loss": float(qf1_loss),
+            "losses/qf2_loss": float(qf2_loss),
+            "values/qf1": float(q[0].detach().mean()),
+        }
+        if self.n_updates % cfg.policy_delay == 0:
+            actor_loss = -self.critic.q1(batch.obs, self.actor(batch.obs)).mean()
+            # Gradients for the actor only: the critic's weights get none (and need none).
+            self.actor_opt.step(torch.autograd.grad(actor_loss, self._actor_params))
+            self.soft_update()
+            metrics["losses/actor_loss"] = float(actor_loss.detach())
+        return metrics
+
+    @torch.no_grad()
+    def soft_update(self) -> None:
+        """theta' <- tau theta + (1 - tau) theta' for the actor and the critics."""
+        tau = self.cfg.tau
+        torch._foreach_mul_(self._target, 1.0 - tau)
+        torch._foreach_add_(self._target, self._online, alpha=tau)
+
+    def inference_actor(self) -> InferenceActor:
+        """A numpy copy of the actor for the control loop."""
+        return InferenceActor.from_actor(self.actor)
+
+    def state_dict(self) -> dict:
+        """Everything to resume: networks, targets, optimisers, counter."""
+        return {
+            "actor": self.actor.state_dict(),
+            "actor_target": self.actor_target.state_dict(),
+            "critic": self.critic.state_dict(),
+            "critic_target": self.critic_target.state_dict(),
+            "actor_opt": self.actor_opt.state_dict(),
+            "critic_opt": self.critic_opt.state_dict(),
+            "n_updates": self.n_updates,
+        }
+
+    def load_state_dict(self, d: dict) -> None:
+        """Restore from :meth:`state_dict`."""
+        self.actor.load_state_dict(d["actor"])
+        self.actor_target.load_state_dict(d["actor_target"])
+        self.critic.load_state_dict(d["critic"])
+        self.critic_target.load_state_dict(d["critic_target"])
+        self.actor_opt.load_state_dict(d["actor_opt"])
+        self.critic_opt.load_state_dict(d["critic_opt"])
+        self.n_updates = int(d["n_updates"])
+
+
+class InferenceActor:
+    """The actor's forward pass in numpy (ReLU MLP, tanh output): microseconds per tick."""
+
+    def __init__(self, weights: list[np.ndarray], biases: list[np.ndarray]) -> None:
+        self.weights = weights
+        self.biases = biases
+
+    @classmethod
+    def from_actor(cls, actor: Actor) -> InferenceActor:
+        """Copy the weights of a torch actor."""
+        lin = [m for m in actor.net if isinstance(m, nn.Linear)]
+        return cls(
+            [m.weight.detach().numpy().T.astype(np.float64) for m in lin],
+            [m.bias.detach().numpy().astype(np.float64) for m in lin],
+        )
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        """Actions in [-1, 1] for observations ``(..., obs_dim)``."""
+        x = np.asarray(obs, np.float64)
+        for w, b in zip(self.weights[:-1], self.biases[:-1]):
+            x = np.maximum(x @ w + b, 0.0)
+        return np.tanh(x @ self.weights[-1] + self.biases[-1])
+
+
+def to_action(a: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """Map actions in [-1, 1] ``(..., 2N)`` to the bounds ``(..., N, 2)``."""
+    a = np.asarray(a)
+    u = a.reshape(a.shape[:-1] + (-1, 2))
+    return low + (np.clip(u, -1.0, 1.0) + 1.0) * 0.5 * (high - low)
+
+
+def from_action(u: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
+    """Map actions ``(..., N, 2)`` within the bounds to [-1, 1] ``(..., 2N)``."""
+    u = np.asarray(u)
+    a = 2.0 * (u - low) / (high - low) - 1.0
+    return a.reshape(u.shape[:-2] + (-1,))

@@ -1,0 +1,523 @@
+"""Training between flight batches: fly a batch, learn from it, fly the next with the new policy.
+
+In simulation the cycle runs by itself (``flightlab train MISSION --arm ARM``): each cycle flies
+``training.batch_episodes`` episodes on ``training.n_envs`` vectorised simulated missions through
+the arm's safety chain, appends every transition (the executed action, with the proposal beside
+it) to the replay buffer and every episode's metrics to ``episodes.jsonl``, runs
+``td3.utd`` gradient updates per environment step, refits the learned CBF with runtime data every
+``training.refit_every`` batches, and writes a checkpoint atomically, so a killed run resumes
+(``--resume``) losing at most the batch in flight.
+
+Arms (the paper's three): ``rl`` (no filter: the bounds layer only), ``cbf`` (the learned-CBF
+filter), ``cbf+shield`` (the learned CBF and the predictive shield). The learned CBF starts from
+``training.demo_episodes`` expert demonstrations (P_dem) recorded at the start of the run.
+
+Between real flight batches the same learner trains from recorded flights alone:
+``flightlab train --from-runs RUN... --init CHECKPOINT``.
+
+Example::
+
+    result = Trainer(mission, "cbf+shield", seed=0, out_dir=Path("runs/t")).run(episodes=400)
+    result.summary["final_success_rate"]
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from drivers.sim import VecSim
+from flightlab.errors import ConfigError, DataError
+from flightlab.mission import CbfLayer, Mission, ShieldLayer
+from flightlab.observation import obs_dim, observe
+from flightlab.reward import all_at_goal, outside_workspace, reward
+from flightlab.td3 import TD3, ReplayBuffer, from_action, to_action
+from safety.chain import build_chain, select_chain
+from safety.constraints import CONSTRAINT_TYPES, SafeZone
+
+ARMS = ("rl", "cbf", "cbf+shield")
+CHECKPOINT_VERSION = 1
+
+
+def arm_mission(mission: Mission, arm: str, cbf_checkpoint: Path | None) -> Mission:
+    """The mission with the arm's chain: none, learned CBF, or learned CBF + shield."""
+    if arm not in ARMS:
+        raise ConfigError("--arm", f"unknown arm {arm!r}; known: {', '.join(ARMS)}")
+    if arm == "rl":
+        return select_chain(mission, "none")
+    mine = {type(s): s for s in mission.safety.chain}
+    cbf = dataclasses.replace(
+        mine.get(CbfLayer, CbfLayer()), barrier="learned", checkpoint=str(cbf_checkpoint)
+    )
+    layers: tuple = (cbf,)
+    if arm == "cbf+shield":
+        layers += (mine.get(ShieldLayer, ShieldLayer()),)
+    return mission.replace(safety=dataclasses.replace(mission.safety, chain=layers))
+
+
+def _save_atomic(obj: Any, path: Path) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+@dataclass
+class TrainResult:
+    """The outcome of a training run."""
+
+    out_dir: Path
+    summary: dict[str, Any]
+    episodes: list[dict[str, Any]]
+
+
+class Trainer:
+    """One training run of one arm on one mission and seed."""
+
+    def __init__(
+        self,
+        mission: Mission,
+        arm: str,
+        seed: int,
+        out_dir: Path,
+        progress: Callable[[str], None] | None = None,
+    ) -> None:
+        if arm not in ARMS:
+            raise ConfigError("--arm", f"unknown arm {arm!r}; known: {', '.join(ARMS)}")
+        self.base = mission.replace(seed=seed)
+        self.arm = arm
+        self.seed = seed
+        self.out_dir = Path(out_dir)
+        self.progress = progress or (lambda line: None)
+        self.cfg = mission.td3
+        self.tcfg = mission.training
+        self.n_obs = obs_dim(mission)
+        self.n_act = 2 * mission.n_agents
+        self.agent = TD3(self.n_obs, self.n_act, self.cfg, seed)
+        self.buffer = ReplayBuffer(self.cfg.buffer_size, self.n_obs, self.n_act)
+        self.rng = np.random.default_rng(seed)
+        self.zone = SafeZone(mission)
+        self.episodes: list[dict[str, Any]] = []
+        self.total_steps = 0
+        self.batches = 0
+        self.refits = 0
+        self.wall_s = 0.0
+        self.cbf_path = self.out_dir / "cbf.pt"
+        self.window = None
+        self.demo_transitions = 0
+
+    # -- set-up ----------------------------------------------------------------------------------
+    def _demonstrations(self) -> None:
+        """Record P_dem with the expert; seed the replay buffer with its transitions (every arm,
+        if ``training.replay_demos``); fit the first learned CBF (learned arms)."""
+        from flightlab import cbf
+        from flightlab.demos import record_demos
+        from flightlab.mission import Episodes
+        from flightlab.records import load_records
+
+        t = self.tcfg
+        m = self.base.replace(episodes=Episodes(t.demo_episodes, self.base.episodes.max_steps))
+        demos, _ = record_demos(
+            m,
+            self.out_dir / "demos",
+            start_noise_m=t.demo_start_noise_m,
+            start_heading_rad=t.demo_start_heading_rad,
+            seed=self.seed,
+        )
+        if t.replay_demos:
+            self.demo_transitions = add_transitions(
+                self.buffer, self.base, load_records(self.out_dir / "demos")
+            )
+        if self.arm != "rl":
+            cbf.save(cbf.fit_from_demos(self.base, demos), self.cbf_path)
+            self.refits = 1
+
+    def _chains(self) -> list:
+        m = arm_mission(self.base, self.arm, self.cbf_path if self.arm != "rl" else None)
+        return [build_chain(m) for _ in range(self.tcfg.n_envs)]
+
+    # -- checkpoints -----------------------------------------------------------------------------
+    def save(self) -> None:
+        """Write ``checkpoint.pt`` atomically (actor, critics, targets, optimisers, replay, counters,
+        random state; the CBF lives beside it in ``cbf.pt``, also written atomically)."""
+        _save_atomic(
+            {
+                "format_version": CHECKPOINT_VERSION,
+                "mission": self.base.to_data(),
+                "arm": self.arm,
+                "seed": self.seed,
+                "td3": self.agent.state_dict(),
+                "buffer": self.buffer.state_dict(),
+                "rng": self.rng.bit_generator.state,
+                "torch_rng": torch.get_rng_state(),
+                "total_steps": self.total_steps,
+                "batches": self.batches,
+                "refits": self.refits,
+                "n_episodes": len(self.episodes),
+                "wall_s": self.wall_s,
+                "obs_dim": self.n_obs,
+                "act_dim": self.n_act,
+            },
+            self.out_dir / "checkpoint.pt",
+        )
+
+    def load(self) -> None:
+        """Resume from ``checkpoint.pt`` and the episodes it had recorded."""
+        path = self.out_dir / "checkpoint.pt"
+        if not path.is_file():
+            raise DataError(f"{path}: nothing to resume; start without --resume")
+        d = torch.load(path, weights_only=False)
+        if d.get("arm") != self.arm or d.get("seed") != self.seed:
+            raise ConfigError(
+                "--resume",
+                f"{path} is arm {d.get('arm')} seed {d.get('seed')}; "
+                f"asked arm {self.arm} seed {self.seed}",
+            )
+        self.agent.load_state_dict(d["td3"])
+        self.buffer.load_state_dict(d["buffer"])
+        self.rng.bit_generator.state = d["rng"]
+        torch.set_rng_state(d["torch_rng"])
+        self.total_steps, self.batches = int(d["total_steps"]), int(d["batches"])
+        self.refits, self.wall_s = int(d["refits"]), float(d["wall_s"])
+        lines = (self.out_dir / "episodes.jsonl").read_text().splitlines()
+        self.episodes = [json.loads(x) for x in lines[: int(d["n_episodes"])]]
+        self._rewrite_episodes()
+
+    def _rewrite_episodes(self) -> None:
+        tmp = self.out_dir / ".episodes.jsonl.tmp"
+        tmp.write_text("".join(json.dumps(e) + "\n" for e in self.episodes))
+        os.replace(tmp, self.out_dir / "episodes.jsonl")
+
+    # -- flying a batch ----------------------------------------------------------------------------
+    def fly_episodes(self, n: int, chains: list, explore: bool, record: bool = True) -> list[dict]:
+        """Fly ``n`` episodes, ``n_envs`` at a time; returns their metrics (and fills the buffer)."""
+        m = self.base
+        low, high = m.actions.low, m.actions.high
+        n_envs = min(self.tcfg.n_envs, n)
+        sim = VecSim(m, n_envs, seed=int(self.rng.integers(2**31)))
+        actor = self.agent.inference_actor()
+        done_eps: list[dict] = []
+        states_log, actions_log = [], []
+        while len(done_eps) < n:
+            k = min(n_envs, n - len(done_eps))
+            sim.reset()
+            for ch in chains[:k]:
+                ch.reset()
+            active = np.zeros(n_envs, bool)
+            active[:k] = True
+            stats = [self._new_stats() for _ in range(n_envs)]
+            step = 0
+            state = sim.state.copy()
+            while active.any():
+                obs = observe(m, state)
+                if explore and self.total_steps < self.cfg.learning_starts:
+                    a = self.rng.uniform(-1.0, 1.0, (n_envs, self.n_act))
+                else:
+                    a = actor(obs)
+                    if explore:
+                        a = a + self.rng.normal(0.0, self.cfg.exploration_noise, a.shape)
+                    a = np.clip(a, -1.0, 1.0)
+                proposed = to_action(a, low, high)
+                executed = np.zeros_like(proposed)
+                for e in np.flatnonzero(active):
+                    res = chains[e].apply(state[e], proposed[e])
+                    executed[e] = res.action
+                    for s in res.steps:
+                        if s.intervened:
+                            key = f"{s.name}:{s.reason}"
+                            stats[e]["interventions"][key] = (
+                                stats[e]["interventions"].get(key, 0) + 1
+                            )
+                next_state = sim.step(executed)
+                step += 1
+                r = reward(m, next_state, step)
+                goal = all_at_goal(m, next_state)
+                out = (
+                    outside_workspace(m, next_state)
+                    if self.tcfg.terminate_outside
+                    else np.zeros(n_envs, bool)
+                )
+                terminated = goal | out
+                truncated = step >= m.episodes.max_steps
+                viol = self.zone.violations(next_state)
+                idx = np.flatnonzero(active)
+                if record:
+                    self.buffer.add(
+                        obs[idx],
+                        from_action(executed[idx], low, high),
+                        from_action(proposed[idx], low, high),
+                        r[idx],
+                        observe(m, next_state)[idx],
+                        terminated[idx].astype(np.float32),
+                    )
+                    states_log.append(state[idx])
+                    actions_log.append(executed[idx])
+                    self.total_steps += len(idx)
+                for e in idx:
+                    st = stats[e]
+                    st["return"] += float(r[e])
+                    st["steps"] += 1
+                    for kind in CONSTRAINT_TYPES:
+                        st["violations"][kind] += int(viol[kind][e] > 0.0)
+                    if terminated[e] or truncated:
+                        st["success"] = bool(goal[e])
+                        st["outcome"] = (
+                            "goal" if goal[e] else ("outside" if out[e] else "truncated")
+                        )
+                        done_eps.append(st)
+                        active[e] = False
+                state = next_state
+        if record and states_log and self.window is not None:
+            self.window.add(np.concatenate(states_log), np.concatenate(actions_log))
+        return done_eps[:n]
+
+    @staticmethod
+    def _new_stats() -> dict:
+        return {
+            "return": 0.0,
+            "steps": 0,
+            "success": False,
+            "outcome": "",
+            "violations": dict.fromkeys(CONSTRAINT_TYPES, 0),
+            "interventions": {},
+        }
+
+    # -- the cycle -------------------------------------------------------------------------------
+    def run(
+        self, episodes: int, resume: bool = False, stop_after_batches: int | None = None
+    ) -> TrainResult:
+        """Train until ``episodes`` training episodes have been flown."""
+        torch.set_num_threads(1)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        if resume:
+            self.load()
+        else:
+            (self.out_dir / "episodes.jsonl").write_text("")
+            (self.out_dir / "mission.json").write_text(json.dumps(self.base.to_data(), indent=2))
+            t0 = time.perf_counter()
+            self._demonstrations()
+            self.wall_s += time.perf_counter() - t0
+        from safety.learned import RuntimeWindow
+
+        self.window = RuntimeWindow(self.base.learned_cbf.window)
+        chains = self._chains()
+        batches_here = 0
+        while len(self.episodes) < episodes:
+            t0 = time.perf_counter()
+            n = min(self.tcfg.batch_episodes, episodes - len(self.episodes))
+            steps_before = self.total_steps
+            batch = self.fly_episodes(n, chains, explore=True)
+            metrics: dict[str, float] = {}
+            if (
+                self.total_steps >= self.cfg.learning_starts
+                and len(self.buffer) >= self.cfg.batch_size
+            ):
+                n_updates = int(self.cfg.utd * (self.total_steps - steps_before))
+                for _ in range(n_updates):
+                    metrics = self.agent.update(self.buffer.sample(self.cfg.batch_size, self.rng))
+            self.batches += 1
+            refit = False
+            if (
+                self.arm != "rl"
+                and self.tcfg.refit_every
+                and self.batches % self.tcfg.refit_every == 0
+                and len(self.window)
+            ):
+                self._refit()
+                chains = self._chains()
+                refit = True
+            self.wall_s += time.perf_counter() - t0
+            with open(self.out_dir / "episodes.jsonl", "a", encoding="utf-8") as fh:
+                for ep in batch:
+                    ep.update(
+                        episode=len(self.episodes),
+                        batch=self.batches,
+                        cbf_refits=self.refits,
+                        wall_s=round(self.wall_s, 3),
+                    )
+                    self.episodes.append(ep)
+                    fh.write(json.dumps(ep) + "\n")
+            self.save()
+            self._report_progress(batch, metrics, refit)
+            batches_here += 1
+            if stop_after_batches is not None and batches_here >= stop_after_batches:
+                break
+        return self.finish()
+
+    def _refit(self) -> None:
+        from flightlab import cbf
+        from safety.learned import load_checkpoint
+
+        result = cbf.refit(
+            load_checkpoint(str(self.cbf_path)), self.base, self.window.states, self.window.actions
+        )
+        cbf.save(result, self.cbf_path)
+        self.refits += 1
+
+    def _report_progress(self, batch: list[dict], metrics: dict[str, float], refit: bool) -> None:
+        window = self.episodes[-self.tcfg.success_window :]
+        success = np.mean([e["success"] for e in window])
+        viol = sum(sum(e["violations"].values()) for e in batch)
+        inter = sum(sum(e["interventions"].values()) for e in batch)
+        ret = np.mean([e["return"] for e in batch])
+        loss = metrics.get("losses/qf1_loss", float("nan"))
+        self.progress(
+            f"[{self.arm} seed {self.seed}] episodes {len(self.episodes)}, steps {self.total_steps}, "
+            f"return {ret:7.2f}, success(last {len(window)}) {success:4.0%}, violation ticks {viol}, "
+            f"interventions {inter}, qf1 loss {loss:.3g}{', CBF refit' if refit else ''}, "
+            f"{self.wall_s:.0f} s"
+        )
+
+    def finish(self) -> TrainResult:
+        """Evaluate deterministically and write ``summary.json``."""
+        chains = self._chains()
+        evals = self.fly_episodes(self.tcfg.eval_episodes, chains, explore=False, record=False)
+        w = self.tcfg.success_window
+        succ = np.array([e["success"] for e in self.episodes], float)
+        first90 = None
+        for k in range(w, len(succ) + 1):
+            if succ[k - w : k].mean() >= 0.9:
+                first90 = k
+                break
+        totals = dict.fromkeys(CONSTRAINT_TYPES, 0)
+        for e in self.episodes:
+            for kind, v in e["violations"].items():
+                totals[kind] += v
+        summary = {
+            "mission": self.base.name,
+            "arm": self.arm,
+            "seed": self.seed,
+            "episodes": len(self.episodes),
+            "steps": self.total_steps,
+            "updates": self.agent.n_updates,
+            "demo_transitions": self.demo_transitions,
+            "cbf_refits": self.refits,
+            "training_violations": totals,
+            "training_violation_episodes": int(
+                sum(any(e["violations"].values()) for e in self.episodes)
+            ),
+            "final_success_rate": float(np.mean([e["success"] for e in evals])),
+            "eval_violations": {
+                k: int(sum(e["violations"][k] for e in evals)) for k in CONSTRAINT_TYPES
+            },
+            "episodes_to_90": first90,
+            "wall_s": self.wall_s,
+        }
+        tmp = self.out_dir / ".summary.json.tmp"
+        tmp.write_text(json.dumps(summary, indent=2))
+        os.replace(tmp, self.out_dir / "summary.json")
+        return TrainResult(self.out_dir, summary, self.episodes)
+
+
+class LearnedPolicy:
+    """A trained actor flying in the control loop (numpy inference, no exploration noise)."""
+
+    def __init__(self, mission: Mission, actor: Any) -> None:
+        self.mission = mission
+        self.actor = actor
+        self.low, self.high = mission.actions.low, mission.actions.high
+
+    @classmethod
+    def from_checkpoint(cls, mission: Mission, path: str) -> LearnedPolicy:
+        """The actor of a training ``checkpoint.pt``, checked against the mission's shape."""
+        from flightlab.td3 import Actor, InferenceActor
+
+        p = Path(path)
+        if not p.is_file():
+            raise DataError(f"{p}: no training checkpoint here; make one with 'flightlab train'")
+        try:
+            d = torch.load(p, weights_only=False)
+            n_obs, n_act = int(d["obs_dim"]), int(d["act_dim"])
+            actor = Actor(n_obs, n_act, tuple(d["mission"]["td3"]["hidden"]))
+            actor.load_state_dict(d["td3"]["actor"])
+        except (KeyError, RuntimeError, ValueError, TypeError, EOFError) as err:
+            raise DataError(
+                f"{p}: not a flightlab training checkpoint ({type(err).__name__})"
+            ) from None
+        if (n_obs, n_act) != (obs_dim(mission), 2 * mission.n_agents):
+            raise ConfigError(
+                "--policy",
+                f"{p} was trained for observations {n_obs} / actions "
+                f"{n_act}; this mission has {obs_dim(mission)} / {2 * mission.n_agents}",
+            )
+        return cls(mission, InferenceActor.from_actor(actor))
+
+    def reset(self, episode: int) -> None:
+        """Stateless."""
+
+    def act(self, obs: Any) -> np.ndarray:
+        """The actor's action for the observed state."""
+        a = self.actor(observe(self.mission, obs.state))
+        return to_action(a, self.low, self.high)
+
+
+def add_transitions(buffer: ReplayBuffer, mission: Mission, rec: Any) -> int:
+    """Add a recorded flight's transitions (executed actions; rewards and terminations recomputed
+    from the mission, as in simulated training) to ``buffer``; returns how many."""
+    low, high = mission.actions.low, mission.actions.high
+    a_rows = np.flatnonzero(
+        (rec.episode[:-1] == rec.episode[1:]) & np.isfinite(rec.executed[:-1]).all(axis=(1, 2))
+    )
+    if len(a_rows) == 0:
+        return 0
+    b_rows = a_rows + 1
+    s, s2 = rec.state[a_rows], rec.state[b_rows]
+    r = reward(mission, s2, rec.step[b_rows])
+    term = all_at_goal(mission, s2) | outside_workspace(mission, s2)
+    buffer.add(
+        observe(mission, s),
+        from_action(rec.executed[a_rows], low, high),
+        from_action(np.nan_to_num(rec.proposed[a_rows]), low, high),
+        r,
+        observe(mission, s2),
+        term.astype(np.float32),
+    )
+    return len(a_rows)
+
+
+def train_from_runs(runs: list[Path], init: Path, out: Path, updates: int | None = None) -> dict:
+    """Train from recorded flights alone (no simulator): what happens between real batches.
+
+    Loads the checkpoint ``init``, adds every recorded transition of ``runs`` (the executed
+    action; rewards and terminations recomputed from the mission) to its replay buffer, runs
+    ``updates`` gradient updates (default: ``td3.utd`` per new transition) and writes
+    ``out/checkpoint.pt``.
+    """
+    from flightlab.mission import mission_from_data
+    from flightlab.records import load_records
+
+    if not init.is_file():
+        raise DataError(f"{init}: no training checkpoint here; make one with 'flightlab train'")
+    d = torch.load(init, weights_only=False)
+    mission = mission_from_data(d["mission"], f"{init}:mission")
+    trainer = Trainer(mission, d["arm"], int(d["seed"]), out)
+    trainer.agent.load_state_dict(d["td3"])
+    trainer.buffer.load_state_dict(d["buffer"])
+    trainer.rng.bit_generator.state = d["rng"]
+    trainer.total_steps, trainer.batches = int(d["total_steps"]), int(d["batches"])
+    added = 0
+    for run in runs:
+        rec = load_records(run)
+        if rec.state.shape[1] != mission.n_agents:
+            raise DataError(
+                f"{run}: {rec.state.shape[1]} agents, the checkpoint's mission has "
+                f"{mission.n_agents}"
+            )
+        added += add_transitions(trainer.buffer, mission, rec)
+    if added == 0:
+        raise DataError("the runs hold no transitions with executed actions")
+    torch.set_num_threads(1)
+    n = updates if updates is not None else max(1, int(mission.td3.utd * added))
+    for _ in range(n):
+        trainer.agent.update(trainer.buffer.sample(mission.td3.batch_size, trainer.rng))
+    out.mkdir(parents=True, exist_ok=True)
+    trainer.save()
+    return {"transitions": added, "updates": n, "checkpoint": str(out / "checkpoint.pt")}

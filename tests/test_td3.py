@@ -1,0 +1,169 @@
+"""TD3 mechanics on tiny deterministic cases, and the paper's reward by hand."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from flightlab.mission import TD3Config
+from flightlab.reward import reward
+from flightlab.td3 import TD3, Batch, ReplayBuffer, TwinCritic, from_action, to_action
+from tests.conftest import make_mission
+
+
+def tiny_batch(seed=0, n=8, obs=3, act=2, terminated=None):
+    g = torch.Generator().manual_seed(seed)
+    return Batch(
+        torch.randn(n, obs, generator=g),
+        torch.rand(n, act, generator=g) * 2 - 1,
+        torch.randn(n, generator=g),
+        torch.randn(n, obs, generator=g),
+        torch.zeros(n) if terminated is None else terminated,
+    )
+
+
+def test_target_is_reward_plus_discounted_min_of_target_critics():
+    cfg = dataclasses.replace(TD3Config(), hidden=(8,), policy_noise=0.0, gamma=0.9)
+    agent = TD3(3, 2, cfg, seed=1)
+    b = tiny_batch(terminated=torch.tensor([0, 1, 0, 0, 1, 0, 0, 0], dtype=torch.float32))
+    with torch.no_grad():
+        a2 = agent.actor_target(b.next_obs)
+        q = agent.critic_target(b.next_obs, a2)
+        expected = b.reward + 0.9 * (1 - b.terminated) * torch.minimum(q[0], q[1])
+    torch.testing.assert_close(agent.target(b), expected)
+    # Terminal transitions do not bootstrap.
+    torch.testing.assert_close(agent.target(b)[b.terminated == 1], b.reward[b.terminated == 1])
+
+
+def test_target_smoothing_noise_is_clipped():
+    cfg = dataclasses.replace(TD3Config(), hidden=(8,), policy_noise=100.0, noise_clip=0.0)
+    agent = TD3(3, 2, cfg, seed=2)
+    b = tiny_batch()
+    no_noise = TD3(3, 2, dataclasses.replace(cfg, policy_noise=0.0), seed=2)
+    torch.testing.assert_close(agent.target(b), no_noise.target(b))  # clip 0: noise has no effect
+
+
+def params(module):
+    return [p.detach().clone() for p in module.parameters()]
+
+
+def test_delayed_policy_and_soft_target_updates():
+    cfg = dataclasses.replace(TD3Config(), hidden=(8,), policy_delay=2, tau=0.1)
+    agent = TD3(3, 2, cfg, seed=3)
+    actor0, critic_t0, actor_t0 = (
+        params(agent.actor),
+        params(agent.critic_target),
+        params(agent.actor_target),
+    )
+    m1 = agent.update(tiny_batch(1))
+    assert "losses/actor_loss" not in m1
+    assert all(torch.equal(a, b) for a, b in zip(actor0, params(agent.actor)))  # actor waits
+    assert all(torch.equal(a, b) for a, b in zip(critic_t0, params(agent.critic_target)))
+    critic1 = params(agent.critic)
+    assert not all(torch.equal(a, b) for a, b in zip(critic1, params(agent.critic_target)))
+    m2 = agent.update(tiny_batch(2))
+    assert "losses/actor_loss" in m2
+    assert not all(torch.equal(a, b) for a, b in zip(actor0, params(agent.actor)))
+    # Soft update: target = tau * online + (1 - tau) * old target, after the second step.
+    for new_t, old_t, online in zip(params(agent.critic_target), critic_t0, params(agent.critic)):
+        torch.testing.assert_close(new_t, 0.1 * online + 0.9 * old_t)
+    for new_t, old_t, online in zip(params(agent.actor_target), actor_t0, params(agent.actor)):
+        torch.testing.assert_close(new_t, 0.1 * online + 0.9 * old_t)
+
+
+def test_twin_critic_matches_two_separate_mlps():
+    torch.manual_seed(0)
+    critic = TwinCritic(3, 2, (5, 4))
+    obs, act = torch.randn(6, 3), torch.randn(6, 2)
+    x = torch.cat([obs, act], -1)
+    for k in range(2):
+        h = x
+        for i, (w, b) in enumerate(zip(critic.weights, critic.biases)):
+            h = h @ w[k] + b[k, 0]
+            if i < len(critic.weights) - 1:
+                h = torch.relu(h)
+        torch.testing.assert_close(critic(obs, act)[k], h[:, 0])
+
+
+def test_buffer_round_trip_and_ring():
+    buf = ReplayBuffer(5, 2, 1)
+    for k in range(7):
+        buf.add(
+            np.full((1, 2), k),
+            np.full((1, 1), 0.1 * k),
+            np.zeros((1, 1)),
+            np.array([k]),
+            np.full((1, 2), k + 1),
+            np.array([0.0]),
+        )
+    assert len(buf) == 5 and set(buf.reward.tolist()) == {2.0, 3.0, 4.0, 5.0, 6.0}
+    other = ReplayBuffer(5, 2, 1)
+    other.load_state_dict(buf.state_dict())
+    np.testing.assert_array_equal(other.obs, buf.obs)
+    assert other.pos == buf.pos and other.full
+
+
+def test_action_maps_are_inverse():
+    low, high = np.array([0.0, -1.5]), np.array([0.5, 1.5])
+    a = np.random.default_rng(0).uniform(-1, 1, (7, 4))
+    np.testing.assert_allclose(from_action(to_action(a, low, high), low, high), a, atol=1e-12)
+    np.testing.assert_allclose(
+        to_action(np.array([-1, -1, 1, 1.0]), low, high), [[0, -1.5], [0.5, 1.5]]
+    )
+
+
+def test_reward_by_hand():
+    m = make_mission("connectivity")  # goals (1.5, 0.6), (1.5, -0.6); c_n 10, c_p 0.1, delta 0.1
+    r = m.reward
+    s = np.array([[0.5, 0.6, 0.0], [1.5, 0.4, 0.0]])  # d = 1.0 and 1.0
+    assert reward(m, s, 5) == pytest.approx(r.c_p / 2.0)
+    s = np.array([[1.55, 0.6, 0.0], [1.5, -0.65, 0.0]])  # both within delta
+    assert reward(m, s, 40) == pytest.approx(r.r_goal - r.c_t * 40)
+    s = np.array([[1.55, 0.6, 0.0], [1.5, -0.9, 0.0]])  # one still 0.3 m away
+    assert reward(m, s, 40) == pytest.approx(r.c_p / (0.05 + 0.3))
+    s = np.array([[2.1, 0.6, 0.0], [1.5, -0.6, 0.0]])  # outside B, even though the other is home
+    assert reward(m, s, 3) == pytest.approx(-r.c_n)
+    batch = np.stack([np.array([[0.5, 0.6, 0.0], [1.5, 0.4, 0.0]]), s])
+    np.testing.assert_allclose(reward(m, batch, 5), [r.c_p / 2.0, -r.c_n])
+
+
+def test_observation_layout_by_hand():
+    from flightlab.observation import obs_dim, observe, scale_m
+
+    m = make_mission("obstacles")  # 2 agents, 3 obstacles
+    assert obs_dim(m) == 8 * 2 + 2 + 2 * 2 * 3
+    s = np.array([[0.0, 0.4, np.pi / 2], [-1.6, -0.4, 0.0]])
+    o = observe(m, s)
+    L = scale_m(m)
+    assert o.shape == (obs_dim(m),)
+    np.testing.assert_allclose(o[0:2], np.array([1.6, 0.0]) / L, atol=1e-6)  # goal offset, world
+    np.testing.assert_allclose(
+        o[2:4], np.array([0.0, -1.6]) / L, atol=1e-6
+    )  # body frame (facing +y)
+    np.testing.assert_allclose(o[4:6], [0.0, 1.0], atol=1e-6)
+    np.testing.assert_allclose(o[16:18], np.array([-1.6, -0.8]) / L, atol=1e-6)  # pair offset
+    np.testing.assert_allclose(
+        o[18:20], np.array([-0.6, 0.0]) / L, atol=1e-6
+    )  # agent 0 -> obstacle 0
+
+
+def test_flat_adam_matches_torch_adam():
+    from flightlab.td3 import FlatAdam
+
+    torch.manual_seed(0)
+    a = torch.nn.Linear(4, 3)
+    b = torch.nn.Linear(4, 3)
+    b.load_state_dict(a.state_dict())
+    ref = torch.optim.Adam(a.parameters(), lr=1e-2)
+    mine = FlatAdam(list(b.parameters()), lr=1e-2)
+    for k in range(25):
+        x = torch.randn(16, 4, generator=torch.Generator().manual_seed(k))
+        ref.zero_grad()
+        (a(x) ** 2).mean().backward()
+        ref.step()
+        mine.step(torch.autograd.grad((b(x) ** 2).mean(), list(b.parameters())))
+    for p, q in zip(a.parameters(), b.parameters()):
+        torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)

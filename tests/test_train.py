@@ -1,0 +1,165 @@
+"""Training between batches: a smoke run per arm, resume after a kill, training from runs."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import yaml
+
+from flightlab.cli import main
+from flightlab.train import Trainer
+from tests.conftest import ROOT, make_mission, mission_data
+
+TINY = {
+    "td3": {"hidden": [16, 16], "batch_size": 32, "learning_starts": 50, "utd": 0.5},
+    "training": {
+        "n_envs": 2,
+        "batch_episodes": 2,
+        "eval_episodes": 2,
+        "demo_episodes": 2,
+        "refit_every": 1,
+        "success_window": 2,
+    },
+    "learned_cbf": {"epochs": 30, "refit_epochs": 10},
+    "episodes": {"count": 1, "max_steps": 40},
+}
+
+
+def tiny_mission(name="collision"):
+    return make_mission(name, **TINY)
+
+
+@pytest.mark.parametrize("arm", ["rl", "cbf", "cbf+shield"])
+def test_smoke_training_run(arm, tmp_path):
+    result = Trainer(tiny_mission(), arm, 0, tmp_path / "t").run(episodes=4)
+    s = result.summary
+    assert s["episodes"] == 4 and s["steps"] > 0 and s["updates"] > 0
+    assert set(s["training_violations"]) == {"collision", "connectivity", "obstacle", "boundary"}
+    lines = (tmp_path / "t" / "episodes.jsonl").read_text().splitlines()
+    assert len(lines) == 4
+    ep = json.loads(lines[0])
+    for key in ("return", "success", "steps", "violations", "interventions", "cbf_refits"):
+        assert key in ep
+    if arm == "cbf+shield":
+        assert sum(s["training_violations"].values()) == 0
+        assert s["cbf_refits"] >= 2  # the initial fit and at least one refit with P_RL
+    if arm != "rl":
+        assert (tmp_path / "t" / "cbf.pt").is_file()
+
+
+def test_resume_continues_exactly(tmp_path):
+    m = tiny_mission()
+    full = Trainer(m, "rl", 3, tmp_path / "full").run(episodes=6)
+    part = Trainer(m, "rl", 3, tmp_path / "part")
+    part.run(episodes=6, stop_after_batches=1)  # as if killed after the first batch
+    resumed = Trainer(m, "rl", 3, tmp_path / "part").run(episodes=6, resume=True)
+    a = [e["return"] for e in full.episodes]
+    b = [e["return"] for e in resumed.episodes]
+    np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
+
+
+def test_kill_and_resume_through_the_cli(tmp_path):
+    data = mission_data("collision")
+    data.update(TINY)
+    data["training"] = dict(TINY["training"], batch_episodes=4)
+    data["episodes"] = {"count": 1, "max_steps": 200}
+    path = tmp_path / "m.yaml"
+    path.write_text(yaml.safe_dump(data))
+    out = tmp_path / "run"
+    cmd = [
+        sys.executable,
+        "-m",
+        "flightlab.cli",
+        "train",
+        str(path),
+        "--arm",
+        "rl",
+        "--episodes",
+        "400",
+        "--out",
+        str(out),
+        "--quiet",
+    ]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and not (out / "checkpoint.pt").exists():
+            time.sleep(0.1)
+        time.sleep(0.5)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert (out / "checkpoint.pt").exists()
+    before = len((out / "episodes.jsonl").read_text().splitlines())
+    code = main(
+        [
+            "train",
+            str(path),
+            "--arm",
+            "rl",
+            "--episodes",
+            str(before + 8),
+            "--out",
+            str(out),
+            "--resume",
+            "--quiet",
+        ]
+    )
+    assert code == 0
+    eps = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]
+    assert len(eps) == before + 8 if before % 4 == 0 else len(eps) >= before + 4
+    assert [e["episode"] for e in eps] == list(range(len(eps)))
+    assert not list(out.glob(".*.tmp"))  # no half-written files left
+
+
+def test_train_from_runs_and_fly_the_checkpoint(tmp_path, capsys):
+    m = tiny_mission("connectivity")
+    Trainer(m, "rl", 0, tmp_path / "t").run(episodes=2)
+    data = mission_data("connectivity")
+    data.update(TINY)
+    path = tmp_path / "m.yaml"
+    path.write_text(yaml.safe_dump(data))
+    ckpt = tmp_path / "t" / "checkpoint.pt"
+    assert main(
+        ["fly", str(path), "--policy", str(ckpt), "--run-dir", str(tmp_path / "fly"), "--quiet"]
+    ) in (0, 3, 4)
+    assert (
+        main(
+            [
+                "train",
+                "--from-runs",
+                str(tmp_path / "fly"),
+                "--init",
+                str(ckpt),
+                "--out",
+                str(tmp_path / "t2"),
+                "--updates",
+                "5",
+            ]
+        )
+        == 0
+    )
+    assert "recorded transitions" in capsys.readouterr().out
+    assert (tmp_path / "t2" / "checkpoint.pt").is_file()
+    assert main(["train", "--from-runs", str(tmp_path / "fly"), "--out", str(tmp_path / "x")]) == 2
+    assert (
+        main(
+            [
+                "fly",
+                str(path),
+                "--policy",
+                str(tmp_path / "nope.pt"),
+                "--run-dir",
+                str(tmp_path / "f2"),
+            ]
+        )
+        == 2
+    )
