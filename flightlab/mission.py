@@ -399,7 +399,7 @@ class TD3Config:
     #: Soft target update rate tau.
     tau: float = spec(0.005, lo=0.0, lo_open=True, hi=1.0)
     #: Adam learning rates of the actor and of the critics.
-    actor_lr: float = spec(1e-3, lo=0.0, lo_open=True)
+    actor_lr: float = spec(1e-4, lo=0.0, lo_open=True)
     critic_lr: float = spec(1e-3, lo=0.0, lo_open=True)
     #: Mini-batch size of each gradient update.
     batch_size: int = spec(256, lo=1)
@@ -416,9 +416,9 @@ class TD3Config:
     #: Replay buffer capacity, transitions.
     buffer_size: int = spec(200_000, lo=1)
     #: Environment steps of uniformly random actions before learning starts.
-    learning_starts: int = spec(2_000, lo=0)
+    learning_starts: int = spec(5_000, lo=0)
     #: Gradient updates per environment step (update-to-data ratio).
-    utd: float = spec(0.5, lo=0.0, hi=64.0)
+    utd: float = spec(1.0, lo=0.0, hi=64.0)
 
 
 @dataclass(frozen=True)

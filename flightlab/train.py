@@ -269,6 +269,8 @@ class Trainer:
                         st["violations"][kind] += int(viol[kind][e] > 0.0)
                     if terminated[e] or truncated:
                         st["success"] = bool(goal[e])
+                        d = np.linalg.norm(next_state[e, :, :2] - m.goals, axis=-1)
+                        st["final_goal_distance_m"] = [round(float(x), 3) for x in d]
                         st["outcome"] = (
                             "goal" if goal[e] else ("outside" if out[e] else "truncated")
                         )
