@@ -12,6 +12,7 @@ Example::
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -121,7 +122,23 @@ def refit(ckpt: Checkpoint, mission: Mission, states: np.ndarray, actions: np.nd
     checkpoint's h, and added to the P_RL the checkpoint already holds.
     """
     _check_constraints(mission)
-    cfg = mission.learned_cbf
+    layer = next((x for x in mission.safety.chain if isinstance(x, CbfLayer)), CbfLayer())
+    check_compatible(
+        ckpt,
+        mission,
+        dataclasses.replace(layer, alpha=ckpt.alpha[0], alpha_gain=ckpt.alpha[1]),
+        "checkpoint",
+    )
+    # The checkpoint's feature map and network shape win over the mission's: a refit continues
+    # the same function.
+    saved = ckpt.config
+    cfg = dataclasses.replace(
+        mission.learned_cbf,
+        lookahead_m=ckpt.lookahead_m,
+        hidden=tuple(saved["hidden"]),
+        feature_scale=float(saved["feature_scale"]),
+    )
+    mission = mission.replace(learned_cbf=cfg)
     alpha = ckpt.alpha
     new, counts = select_runtime_pairs(states, actions, mission, ckpt.model_numpy(), cfg)
     rl = PairData(

@@ -133,8 +133,13 @@ def cmd_fly(args: argparse.Namespace) -> int:
     policy_name = args.policy or mission.policy.type
     policy = make_policy(mission, policy_name)
     plant = create_plant(args.backend, mission, clock=clock)
+    from safety.chain import build_chain
+
+    chain = build_chain(mission)  # loads learned checkpoints: fails before anything is written
     if args.run_dir:
         run_dir = Path(args.run_dir)
+        if run_dir.exists() and not run_dir.is_dir():
+            raise ConfigError("--run-dir", f"{run_dir} is a file; give a directory")
         if run_dir.exists() and any(run_dir.iterdir()):
             raise ConfigError("--run-dir", f"{run_dir} exists and is not empty; choose a new one")
     else:
@@ -156,6 +161,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
         policy,
         run_dir,
         clock=clock,
+        chain=chain,
         backend=args.backend,
         policy_name=policy_name,
         pacing="realtime" if realtime else "lockstep",
@@ -349,6 +355,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     mission = load_mission(args.mission)
     if args.out:
         out = Path(args.out)
+        if out.exists() and not out.is_dir():
+            raise ConfigError("--out", f"{out} is a file; give a directory")
         if out.exists() and any(out.iterdir()) and not args.resume:
             raise ConfigError(
                 "--out", f"{out} is not empty; use --resume to continue it or a new path"

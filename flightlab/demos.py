@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import json
 import os
+import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -109,7 +110,7 @@ def load_demos(path: str | Path) -> Demos:
                 tuple(str(s) for s in z["sources"]),
                 mission,
             )
-    except (KeyError, ValueError, OSError) as err:
+    except (KeyError, ValueError, OSError, zipfile.BadZipFile, EOFError) as err:
         raise DataError(f"{path}: not a flightlab demonstrations file ({err})") from None
     n = mission.n_agents
     m = len(demos.states)

@@ -122,6 +122,11 @@ class ControlLoop:
         except FlightlabError as err:
             outcome, reason = "aborted", str(err)
             self._event("abort", "stop", None, reason)
+        except KeyboardInterrupt:
+            # Outside the step loop (take-off, flying to the start, landing): the flight scope
+            # has already landed or stopped the vehicles on its way out.
+            outcome, reason = "interrupted", "operator interrupt (Ctrl-C)"
+            self._event("interrupted", "land", None, reason)
         finally:
             summary = self.acc.summary(
                 outcome=outcome, reason=reason, wall_s=time.monotonic() - wall0, **summary_extra

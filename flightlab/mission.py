@@ -178,7 +178,7 @@ class WatchdogLimits:
 
     #: A tick whose compute time exceeds the period by this factor is an overrun.
     overrun_factor: float = spec(1.0, lo=0.0, lo_open=True)
-    #: This many consecutive overruns end the flight (land); fewer only hold a safe command.
+    #: This many consecutive overruns end the flight (land); fewer only warn.
     max_consecutive_overruns: int = spec(5, lo=1)
     #: State older than this (s) holds a safe command for the tick.
     stale_hold_s: float = spec(0.2, lo=0.0, lo_open=True)
@@ -266,6 +266,11 @@ class LearnedCbf:
     lookahead_m: float = spec(0.05, lo=0.0, hi=1.0)
     #: Hidden layer widths of the MLP (tanh).
     hidden: tuple[int, ...] = (32, 32)
+
+    def __post_init__(self) -> None:
+        if not self.hidden or any(w < 1 for w in self.hidden):
+            raise ConfigError("hidden", f"widths must be at least 1, got {list(self.hidden)}")
+
     #: Input scale of the network, 1/m (features are multiplied by it): sharper h for larger.
     feature_scale: float = spec(3.0, lo=0.0, lo_open=True)
     #: Adam learning rate.
@@ -405,6 +410,11 @@ class TD3Config:
     batch_size: int = spec(256, lo=1)
     #: Hidden layer widths of the actor and of each critic.
     hidden: tuple[int, ...] = (64, 64)
+
+    def __post_init__(self) -> None:
+        if not self.hidden or any(w < 1 for w in self.hidden):
+            raise ConfigError("hidden", f"widths must be at least 1, got {list(self.hidden)}")
+
     #: Std of the target policy smoothing noise sigma~ (in the [-1, 1] action space).
     policy_noise: float = spec(0.2, lo=0.0)
     #: Clip c of the smoothing noise.
@@ -474,6 +484,14 @@ class Mission:
 
     def __post_init__(self) -> None:
         _check_geometry(self)
+        _check_chain(self)
+        if self.sim.latency_s >= self.watchdog.stale_hold_s:
+            raise ConfigError(
+                "sim.latency_s",
+                f"{self.sim.latency_s} s is at least watchdog.stale_hold_s "
+                f"({self.watchdog.stale_hold_s} s): every tick would hold; lower the latency "
+                "or raise the limit",
+            )
         for k, layer in enumerate(self.safety.chain):
             if isinstance(layer, CbfLayer) and layer.barrier == "learned" and not layer.checkpoint:
                 raise ConfigError(
@@ -558,6 +576,38 @@ def _check_geometry(m: Mission) -> None:
         raise ConfigError(
             "sim.faults.agent", f"must name one of the {len(m.agents)} agents (0-based)"
         )
+
+
+def _check_chain(m: Mission) -> None:
+    """A CBF layer's look-ahead tightening must leave a safe set, and the starts must lie in it."""
+    c = m.constraints
+    for k, layer in enumerate(m.safety.chain):
+        if not isinstance(layer, CbfLayer) or layer.barrier != "analytic":
+            continue
+        path = f"safety.chain[{k}].lookahead_m"
+        l2 = 2.0 * layer.lookahead_m
+        if c.collision and c.connectivity and m.n_agents > 1:
+            if c.connectivity.max_separation_m - l2 <= c.collision.min_separation_m + l2:
+                raise ConfigError(
+                    path,
+                    f"{layer.lookahead_m} m leaves no separation between d_min + 2l and d_max - 2l; "
+                    "use a shorter look-ahead",
+                )
+        ws = m.workspace
+        shrink = 2.0 * ((c.boundary.margin_m if c.boundary else 0.0) + layer.lookahead_m)
+        if c.boundary and (ws.x[1] - ws.x[0] <= shrink or ws.y[1] - ws.y[0] <= shrink):
+            raise ConfigError(path, "the workspace shrunk by margin + look-ahead is empty")
+        from safety.barriers import LookaheadBarriers
+
+        h, _ = LookaheadBarriers(m, layer.lookahead_m).evaluate(m.starts)
+        if len(h) and h.min() < 0.0:
+            bad = LookaheadBarriers(m, layer.lookahead_m).labels[int(np.argmin(h))]
+            raise ConfigError(
+                "agents",
+                f"a start violates the CBF's barrier {bad} (by {-h.min():.3f} m with look-ahead "
+                f"{layer.lookahead_m} m): the filter would start outside its safe set; move the "
+                "start or turn it away",
+            )
 
 
 def _parse_layers(data: Any) -> Any:

@@ -65,6 +65,19 @@ def run_flight(
         progress=progress,
         starts=starts,
     )
-    result = loop.run(backend=backend, policy=policy_name, run_dir=str(run_dir))
+    try:
+        result = loop.run(backend=backend, policy=policy_name, run_dir=str(run_dir))
+    except BaseException as err:
+        # A bug escaped the loop (the vehicles were already brought down by the flight scope):
+        # the summary still records what was flown.
+        summary = loop.acc.summary(
+            outcome="aborted",
+            reason=f"{type(err).__name__}: {err}",
+            backend=backend,
+            policy=policy_name,
+            run_dir=str(run_dir),
+        )
+        write_json_atomic(run_dir / "summary.json", summary)
+        raise
     write_json_atomic(run_dir / "summary.json", result.summary)
     return result

@@ -91,24 +91,23 @@ class ReplayBuffer:
         )
 
     def state_dict(self) -> dict:
-        """Arrays and position, for checkpoints."""
+        """Arrays (as tensors, loadable with ``weights_only=True``) and position."""
         n = len(self)
-        return {
-            "obs": self.obs[:n],
-            "next_obs": self.next_obs[:n],
-            "action": self.action[:n],
-            "proposed": self.proposed[:n],
-            "reward": self.reward[:n],
-            "terminated": self.terminated[:n],
-            "pos": self.pos,
-            "full": self.full,
-        }
+        arrays = ("obs", "next_obs", "action", "proposed", "reward", "terminated")
+        out: dict = {k: torch.from_numpy(getattr(self, k)[:n].copy()) for k in arrays}
+        return out | {"pos": self.pos, "full": self.full}
 
     def load_state_dict(self, d: dict) -> None:
         """Restore from :meth:`state_dict`."""
         n = len(d["obs"])
+        if n > self.capacity or tuple(d["obs"].shape[1:]) != self.obs.shape[1:]:
+            raise ValueError(
+                f"a buffer of {n} x {tuple(d['obs'].shape[1:])} does not fit "
+                f"{self.capacity} x {self.obs.shape[1:]}"
+            )
         for key in ("obs", "next_obs", "action", "proposed", "reward", "terminated"):
-            getattr(self, key)[:n] = d[key]
+            v = d[key]
+            getattr(self, key)[:n] = v.numpy() if isinstance(v, torch.Tensor) else v
         self.pos, self.full = int(d["pos"]), bool(d["full"])
 
 

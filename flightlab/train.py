@@ -64,6 +64,44 @@ def arm_mission(mission: Mission, arm: str, cbf_checkpoint: Path | None) -> Miss
     return mission.replace(safety=dataclasses.replace(mission.safety, chain=layers))
 
 
+def load_training_checkpoint(path: Path) -> dict:
+    """Read a training ``checkpoint.pt`` safely (``weights_only=True``: no code is unpickled);
+    any unreadable or foreign file is a :class:`DataError`."""
+    import pickle
+    import zipfile
+
+    p = Path(path)
+    if not p.is_file():
+        raise DataError(f"{p}: no training checkpoint here; make one with 'flightlab train'")
+    try:
+        d = torch.load(p, weights_only=True)
+        if not isinstance(d, dict) or d.get("format_version") != CHECKPOINT_VERSION:
+            raise DataError(
+                f"{p}: not a flightlab training checkpoint (format "
+                f"{d.get('format_version') if isinstance(d, dict) else '?'})"
+            )
+        for key in ("mission", "arm", "seed", "td3", "buffer", "obs_dim", "act_dim"):
+            d[key]  # noqa: B018 - presence check
+        return d
+    except DataError:
+        raise
+    except (
+        KeyError,
+        RuntimeError,
+        ValueError,
+        TypeError,
+        AttributeError,
+        EOFError,
+        OSError,
+        pickle.UnpicklingError,
+        zipfile.BadZipFile,
+    ) as err:
+        first = (str(err).strip().splitlines() or [""])[0]
+        raise DataError(
+            f"{p}: not a flightlab training checkpoint ({type(err).__name__}: {first})"
+        ) from None
+
+
 def _save_atomic(obj: Any, path: Path) -> None:
     tmp = path.with_name(f".{path.name}.tmp")
     torch.save(obj, tmp)
@@ -112,6 +150,7 @@ class Trainer:
         self.wall_s = 0.0
         self.cbf_path = self.out_dir / "cbf.pt"
         self.window = None
+        self.window_init: tuple[np.ndarray, np.ndarray] | None = None
         self.demo_transitions = 0
 
     # -- set-up ----------------------------------------------------------------------------------
@@ -140,8 +179,9 @@ class Trainer:
             cbf.save(cbf.fit_from_demos(self.base, demos), self.cbf_path)
             self.refits = 1
 
-    def _chains(self) -> list:
-        m = arm_mission(self.base, self.arm, self.cbf_path if self.arm != "rl" else None)
+    def _chains(self, cbf_path: Path | None = None) -> list:
+        path = cbf_path or self.cbf_path
+        m = arm_mission(self.base, self.arm, path if self.arm != "rl" else None)
         return [build_chain(m) for _ in range(self.tcfg.n_envs)]
 
     # -- checkpoints -----------------------------------------------------------------------------
@@ -165,6 +205,13 @@ class Trainer:
                 "wall_s": self.wall_s,
                 "obs_dim": self.n_obs,
                 "act_dim": self.n_act,
+                "demo_transitions": self.demo_transitions,
+                "window_states": None
+                if self.window is None or not len(self.window)
+                else torch.from_numpy(self.window.states.copy()),
+                "window_actions": None
+                if self.window is None or not len(self.window)
+                else torch.from_numpy(self.window.actions.copy()),
             },
             self.out_dir / "checkpoint.pt",
         )
@@ -172,22 +219,36 @@ class Trainer:
     def load(self) -> None:
         """Resume from ``checkpoint.pt`` and the episodes it had recorded."""
         path = self.out_dir / "checkpoint.pt"
-        if not path.is_file():
-            raise DataError(f"{path}: nothing to resume; start without --resume")
-        d = torch.load(path, weights_only=False)
+        d = load_training_checkpoint(path)
         if d.get("arm") != self.arm or d.get("seed") != self.seed:
             raise ConfigError(
                 "--resume",
                 f"{path} is arm {d.get('arm')} seed {d.get('seed')}; "
                 f"asked arm {self.arm} seed {self.seed}",
             )
-        self.agent.load_state_dict(d["td3"])
-        self.buffer.load_state_dict(d["buffer"])
+        shape = (int(d["obs_dim"]), int(d["act_dim"]), tuple(d["mission"]["td3"]["hidden"]))
+        if shape != (self.n_obs, self.n_act, tuple(self.cfg.hidden)):
+            raise ConfigError(
+                "--resume",
+                f"{path} was trained on another mission shape or network size; resume with "
+                "the mission it was started with",
+            )
+        episodes_file = self.out_dir / "episodes.jsonl"
+        if not episodes_file.is_file():
+            raise DataError(f"{episodes_file}: missing; the run directory is incomplete")
+        try:
+            self.agent.load_state_dict(d["td3"])
+            self.buffer.load_state_dict(d["buffer"])
+        except (RuntimeError, ValueError, KeyError) as err:
+            raise DataError(f"{path}: does not fit this mission's learner ({err})") from None
         self.rng.bit_generator.state = d["rng"]
         torch.set_rng_state(d["torch_rng"])
         self.total_steps, self.batches = int(d["total_steps"]), int(d["batches"])
         self.refits, self.wall_s = int(d["refits"]), float(d["wall_s"])
-        lines = (self.out_dir / "episodes.jsonl").read_text().splitlines()
+        self.demo_transitions = int(d.get("demo_transitions", 0))
+        if d.get("window_states") is not None:
+            self.window_init = (d["window_states"].numpy(), d["window_actions"].numpy())
+        lines = episodes_file.read_text().splitlines()
         self.episodes = [json.loads(x) for x in lines[: int(d["n_episodes"])]]
         self._rewrite_episodes()
 
@@ -299,6 +360,14 @@ class Trainer:
         """Train until ``episodes`` training episodes have been flown."""
         torch.set_num_threads(1)
         self.out_dir.mkdir(parents=True, exist_ok=True)
+        (self.out_dir / "cbf.next.pt").unlink(missing_ok=True)
+        if resume and not (self.out_dir / "checkpoint.pt").is_file():
+            # Killed before its first checkpoint (demonstrations, first fit or first batch):
+            # there is nothing to continue, so the run starts over in the same directory.
+            self.progress(
+                f"[{self.arm} seed {self.seed}] no checkpoint yet in {self.out_dir}: starting over"
+            )
+            resume = False
         if resume:
             self.load()
         else:
@@ -310,6 +379,8 @@ class Trainer:
         from safety.learned import RuntimeWindow
 
         self.window = RuntimeWindow(self.base.learned_cbf.window)
+        if self.window_init is not None:
+            self.window.add(*self.window_init)
         chains = self._chains()
         batches_here = 0
         while len(self.episodes) < episodes:
@@ -327,14 +398,15 @@ class Trainer:
                     metrics = self.agent.update(self.buffer.sample(self.cfg.batch_size, self.rng))
             self.batches += 1
             refit = False
+            pending = self.out_dir / "cbf.next.pt"
             if (
                 self.arm != "rl"
                 and self.tcfg.refit_every
                 and self.batches % self.tcfg.refit_every == 0
                 and len(self.window)
             ):
-                self._refit()
-                chains = self._chains()
+                self._refit(pending)
+                chains = self._chains(pending)
                 refit = True
             self.wall_s += time.perf_counter() - t0
             with open(self.out_dir / "episodes.jsonl", "a", encoding="utf-8") as fh:
@@ -348,20 +420,25 @@ class Trainer:
                     self.episodes.append(ep)
                     fh.write(json.dumps(ep) + "\n")
             self.save()
+            if refit:
+                # The refitted CBF becomes current only once the checkpoint that counts it is on
+                # disk: a kill in between resumes with the old CBF and refits again, once.
+                os.replace(pending, self.cbf_path)
+                chains = self._chains()
             self._report_progress(batch, metrics, refit)
             batches_here += 1
             if stop_after_batches is not None and batches_here >= stop_after_batches:
                 break
         return self.finish()
 
-    def _refit(self) -> None:
+    def _refit(self, dest: Path) -> None:
         from flightlab import cbf
         from safety.learned import load_checkpoint
 
         result = cbf.refit(
             load_checkpoint(str(self.cbf_path)), self.base, self.window.states, self.window.actions
         )
-        cbf.save(result, self.cbf_path)
+        cbf.save(result, dest)
         self.refits += 1
 
     def _report_progress(self, batch: list[dict], metrics: dict[str, float], refit: bool) -> None:
@@ -433,10 +510,8 @@ class LearnedPolicy:
         from flightlab.td3 import Actor, InferenceActor
 
         p = Path(path)
-        if not p.is_file():
-            raise DataError(f"{p}: no training checkpoint here; make one with 'flightlab train'")
+        d = load_training_checkpoint(p)
         try:
-            d = torch.load(p, weights_only=False)
             n_obs, n_act = int(d["obs_dim"]), int(d["act_dim"])
             actor = Actor(n_obs, n_act, tuple(d["mission"]["td3"]["hidden"]))
             actor.load_state_dict(d["td3"]["actor"])
@@ -496,15 +571,20 @@ def train_from_runs(runs: list[Path], init: Path, out: Path, updates: int | None
     from flightlab.mission import mission_from_data
     from flightlab.records import load_records
 
-    if not init.is_file():
-        raise DataError(f"{init}: no training checkpoint here; make one with 'flightlab train'")
-    d = torch.load(init, weights_only=False)
+    d = load_training_checkpoint(init)
+    if out.exists() and (out.resolve() == init.parent.resolve() or any(out.iterdir())):
+        raise ConfigError("--out", f"{out} is not empty (or holds --init); choose a new directory")
     mission = mission_from_data(d["mission"], f"{init}:mission")
     trainer = Trainer(mission, d["arm"], int(d["seed"]), out)
-    trainer.agent.load_state_dict(d["td3"])
-    trainer.buffer.load_state_dict(d["buffer"])
+    try:
+        trainer.agent.load_state_dict(d["td3"])
+        trainer.buffer.load_state_dict(d["buffer"])
+    except (RuntimeError, ValueError, KeyError) as err:
+        raise DataError(f"{init}: does not fit its own mission's learner ({err})") from None
     trainer.rng.bit_generator.state = d["rng"]
+    torch.set_rng_state(d["torch_rng"])
     trainer.total_steps, trainer.batches = int(d["total_steps"]), int(d["batches"])
+    trainer.refits, trainer.wall_s = int(d["refits"]), float(d["wall_s"])
     added = 0
     for run in runs:
         rec = load_records(run)
@@ -521,5 +601,14 @@ def train_from_runs(runs: list[Path], init: Path, out: Path, updates: int | None
     for _ in range(n):
         trainer.agent.update(trainer.buffer.sample(mission.td3.batch_size, trainer.rng))
     out.mkdir(parents=True, exist_ok=True)
+    import shutil
+
+    for name in ("cbf.pt", "episodes.jsonl", "mission.json"):
+        if (init.parent / name).is_file():
+            shutil.copy2(init.parent / name, out / name)
+    if (out / "episodes.jsonl").is_file():
+        trainer.episodes = [
+            json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()
+        ]
     trainer.save()
     return {"transitions": added, "updates": n, "checkpoint": str(out / "checkpoint.pt")}

@@ -111,6 +111,10 @@ class _Qp:
             **OSQP_SETTINGS,
         )
 
+    def reset_warm_start(self) -> None:
+        """Forget the last iterate (after a failed solve it may be garbage)."""
+        self.solver.warm_start(x=np.zeros(len(self.q)), y=np.zeros(len(self.l)))
+
     def solve(self, lg_values: np.ndarray, q_u: np.ndarray, b: np.ndarray):  # noqa: ANN201
         """Update the changing data and solve; returns OSQP's result."""
         self.ax[self._lg_slots] = lg_values
@@ -180,8 +184,16 @@ class CbfQpFilter:
     def filter(self, state: np.ndarray, action: np.ndarray) -> Filtered:
         """The filtered action ``(N, 2)`` and why it differs from ``action``."""
         raw = np.asarray(action, float).reshape(-1)
+        stop = np.zeros((self.n, 2))
+        if not np.all(np.isfinite(raw)) or not np.all(np.isfinite(state)):
+            # Never hand NaN to OSQP: its warm start would carry it into every later solve.
+            return Filtered(stop, "non_finite_input", {"moved": float("nan"), "solve_s": 0.0})
         u_rl = np.clip(raw, self.low, self.high)
         h, lg, b = self.constraint_rows(state)
+        if not (np.all(np.isfinite(lg)) and np.all(np.isfinite(b))):
+            return Filtered(
+                stop, "non_finite_barrier", {"moved": float(np.linalg.norm(u_rl)), "solve_s": 0.0}
+            )
         h_min = float(h.min()) if len(h) else float("inf")
         if self.m == 0 or np.all(lg @ u_rl >= b):
             moved = float(np.linalg.norm(u_rl - raw))
@@ -194,16 +206,21 @@ class CbfQpFilter:
         res = self._hard.solve(values, q_u, b)
         reason = "filtered"
         slack_max = 0.0
-        if res.info.status_val not in (1, 2):  # 1 solved, 2 solved inaccurate
+        status = res.info.status_val
+        if status == 2 and not self._rows_hold(lg, res.x[: self.nu] * self.scale, b):
+            status = -1  # "solved inaccurate" that breaks a row: not good enough
+        if status != 1 and status != 2:
+            # 3/4: primal infeasible (a real conflict); anything else: the hard solve failed.
+            reason = "infeasible_relaxed" if status in (3, 4) else "hard_failed_relaxed"
+            self._hard.reset_warm_start()
             res = self._soft.solve(values, q_u, b)
-            reason = "infeasible_relaxed"
             if res.info.status_val in (1, 2):
                 slack_max = float(res.x[self.nu :].max() * self._soft.slack_scale)
         solve_s = time.perf_counter() - t1
         self.solves += 1
         if res.info.status_val not in (1, 2):
             self.failures += 1
-            stop = np.zeros((self.n, 2))
+            self._soft.reset_warm_start()
             details = {
                 "moved": float(np.linalg.norm(u_rl)),
                 "solve_s": solve_s,
@@ -211,7 +228,7 @@ class CbfQpFilter:
                 "status": float(res.info.status_val),
             }
             return Filtered(stop, "solver_failed", details)
-        self.relaxed += reason == "infeasible_relaxed"
+        self.relaxed += reason != "filtered"
         u = np.clip(res.x[: self.nu] * self.scale, self.low, self.high)
         details = {
             "moved": float(np.linalg.norm(u - u_rl)),
@@ -221,3 +238,7 @@ class CbfQpFilter:
             "iters": float(res.info.iter),
         }
         return Filtered(u.reshape(self.n, 2), reason, details)
+
+    @staticmethod
+    def _rows_hold(lg: np.ndarray, u: np.ndarray, b: np.ndarray, tol: float = 1e-3) -> bool:
+        return bool(np.all(lg @ u >= b - tol))

@@ -303,9 +303,11 @@ def fit_barrier(
     """Fit h to expert features (from ``init`` parameters if given, for a refit)."""
     t0 = time.perf_counter()
     rng = np.random.default_rng(cfg.seed)
-    torch.manual_seed(cfg.seed)
     sets = build_sets(np.asarray(z_exp, float), np.asarray(zdot_exp, float), cfg, rng)
-    net = BarrierNet(z_exp.shape[1], cfg.hidden, cfg.feature_scale)
+    # The fit's own seed must not reset the caller's torch random stream (TD3's noise).
+    with torch.random.fork_rng():
+        torch.manual_seed(cfg.seed)
+        net = BarrierNet(z_exp.shape[1], cfg.hidden, cfg.feature_scale)
     if init is not None:
         net.load_state_dict(init)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)

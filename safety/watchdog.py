@@ -14,6 +14,7 @@ trip                    when                                        response
 ``battery_low``         battery under battery_warn_v                 ``LAND``
 ``battery_critical``    battery under battery_critical_v             ``STOP``
 ``vehicle_locked``      a vehicle reports it is locked or crashed    ``STOP``
+``estimate_bad``        a vehicle reports an untrusted estimate      ``HOLD``
 ======================  ==========================================  ===========
 
 ``WARN`` flies on; ``HOLD`` commands every agent to stop (v = omega = 0) for this tick and flies
@@ -102,6 +103,10 @@ class Watchdog:
         for i in range(obs.state.shape[0]):
             if h.locked[i]:
                 trips.append(Trip("vehicle_locked", Response.STOP, i, f"agent {i} is locked"))
+            if not h.estimate_ok[i]:
+                trips.append(
+                    Trip("estimate_bad", Response.HOLD, i, f"agent {i} estimate untrusted")
+                )
             if not h.link_ok[i]:
                 trips.append(Trip("link_lost", Response.LAND, i, f"agent {i} link lost"))
             v = h.battery_v[i]

@@ -111,3 +111,19 @@ def test_cubic_class_k():
     assert alpha(np.array([0.5]))[0] == pytest.approx(0.25)
     with pytest.raises(ValueError):
         class_k("quadratic", 1.0)
+
+
+def test_non_finite_input_stops_and_does_not_poison_later_solves():
+    m = make_mission("obstacles")
+    cbf = CbfQpFilter(LookaheadBarriers(m), m.actions.low, m.actions.high)
+    x = m.starts.copy()
+    x[:, 0] += 0.45  # near obstacles 0 and 1, still inside C
+    assert cbf.constraint_rows(x)[0].min() >= 0
+    push = np.array([[0.5, 0.0], [0.5, 0.0]])
+    before = cbf.filter(x, push)
+    bad = cbf.filter(x, np.array([[np.nan, 0.0], [0.5, 0.0]]))
+    assert bad.reason == "non_finite_input"
+    np.testing.assert_array_equal(bad.action, 0.0)
+    after = cbf.filter(x, push)
+    assert after.reason == before.reason == "filtered"
+    np.testing.assert_allclose(after.action, before.action, atol=1e-4)

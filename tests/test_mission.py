@@ -226,3 +226,22 @@ def test_resolved_mission_is_frozen():
     m = load_mission(Path(ROOT / "missions/connectivity.yaml"))
     with pytest.raises(AttributeError):
         m.rate_hz = 5.0  # type: ignore[misc]
+
+
+def test_start_outside_the_cbf_safe_set_is_rejected(tmp_path, capsys):
+    data = mission_data("obstacles")
+    # 0.36 m from obstacle 0's centre: outside its keep-out radius (0.35) but facing it, so the
+    # look-ahead point (0.05 m ahead) is inside the tightened barrier.
+    data["agents"][0]["start"] = [-0.96, 0.4, 0.0]
+    path = tmp_path / "m.yaml"
+    path.write_text(yaml.safe_dump(data))
+    assert main(["check", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert "violates the CBF's barrier obstacle:0-0" in err and len(err.strip().splitlines()) == 1
+
+
+def test_latency_beyond_the_stale_limit_is_rejected():
+    data = mission_data()
+    data["sim"] = {"latency_s": 0.3}
+    with pytest.raises(ConfigError, match="every tick would hold"):
+        mission_from_data(data)

@@ -189,3 +189,12 @@ def test_shipped_mission_flies_clean_on_manual_clock(name, tmp_path):
     result, rec, _ = fly(make_mission(name), tmp_path)
     assert result.outcome == "completed" and result.summary["watchdog_trips"] == {}
     assert ROOT.exists()
+
+
+def test_untrusted_estimate_holds():
+    m = make_mission()
+    h = Health.nominal(2, 4.0)
+    h.estimate_ok[0] = False
+    obs = Observation(0.0, m.starts, np.zeros(2), h)
+    trips = Watchdog(m).check(obs, compute_s=0.0)
+    assert [(t.kind, t.response, t.agent) for t in trips] == [("estimate_bad", Response.HOLD, 0)]
