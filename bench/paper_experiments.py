@@ -81,7 +81,7 @@ def plots(out: Path, runs: list[dict]) -> list[Path]:
 
 def table(runs: list[dict]) -> str:
     lines = [
-        "| experiment | arm | collision | connectivity | obstacle | boundary | final success | episodes to 90 % | wall time |",
+        "| experiment | arm | collision | connectivity | obstacle | boundary | final success (last / best actor) | episodes to 90 % | wall time |",
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for name in EXPERIMENTS:
@@ -94,6 +94,9 @@ def table(runs: list[dict]) -> str:
                 for k in ("collision", "connectivity", "obstacle", "boundary")
             }
             succ = np.mean([r["final_success_rate"] for r in mine])
+            best = np.mean(
+                [r.get("best_actor_success_rate", r["final_success_rate"]) for r in mine]
+            )
             reached = [r["episodes_to_90"] for r in mine if r["episodes_to_90"] is not None]
             to90 = (
                 f"{np.mean(reached):.0f} ({len(reached)}/{len(mine)} seeds)"
@@ -103,7 +106,7 @@ def table(runs: list[dict]) -> str:
             wall = np.mean([r["wall_s"] for r in mine])
             lines.append(
                 f"| {name} | {arm} | {v['collision']:.0f} | {v['connectivity']:.0f} | "
-                f"{v['obstacle']:.0f} | {v['boundary']:.0f} | {succ:.0%} | {to90} | {wall:.0f} s |"
+                f"{v['obstacle']:.0f} | {v['boundary']:.0f} | {succ:.0%} / {best:.0%} | {to90} | {wall:.0f} s |"
             )
     return "\n".join(lines)
 

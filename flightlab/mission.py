@@ -416,13 +416,13 @@ class TD3Config:
             raise ConfigError("hidden", f"widths must be at least 1, got {list(self.hidden)}")
 
     #: Std of the target policy smoothing noise sigma~ (in the [-1, 1] action space).
-    policy_noise: float = spec(0.2, lo=0.0)
+    policy_noise: float = spec(0.1, lo=0.0)
     #: Clip c of the smoothing noise.
     noise_clip: float = spec(0.5, lo=0.0)
     #: Critic updates per actor (and target) update.
     policy_delay: int = spec(2, lo=1)
     #: Std of the Gaussian exploration noise added to the actor's action while training.
-    exploration_noise: float = spec(0.2, lo=0.0)
+    exploration_noise: float = spec(0.1, lo=0.0)
     #: Replay buffer capacity, transitions.
     buffer_size: int = spec(200_000, lo=1)
     #: Environment steps of uniformly random actions before learning starts.

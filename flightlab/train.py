@@ -152,6 +152,10 @@ class Trainer:
         self.window = None
         self.window_init: tuple[np.ndarray, np.ndarray] | None = None
         self.demo_transitions = 0
+        # The actor of the best flight batch so far (training success rate, then return): TD3's
+        # policy can collapse after a burst of updates, so the run keeps its best policy too.
+        self.best_actor: dict | None = None
+        self.best_score: tuple[float, float] = (-1.0, -float("inf"))
 
     # -- set-up ----------------------------------------------------------------------------------
     def _demonstrations(self) -> None:
@@ -206,6 +210,8 @@ class Trainer:
                 "obs_dim": self.n_obs,
                 "act_dim": self.n_act,
                 "demo_transitions": self.demo_transitions,
+                "best_actor": self.best_actor,
+                "best_score": list(self.best_score),
                 "window_states": None
                 if self.window is None or not len(self.window)
                 else torch.from_numpy(self.window.states.copy()),
@@ -246,6 +252,8 @@ class Trainer:
         self.total_steps, self.batches = int(d["total_steps"]), int(d["batches"])
         self.refits, self.wall_s = int(d["refits"]), float(d["wall_s"])
         self.demo_transitions = int(d.get("demo_transitions", 0))
+        self.best_actor = d.get("best_actor")
+        self.best_score = tuple(d.get("best_score", (-1.0, -float("inf"))))  # type: ignore[assignment]
         if d.get("window_states") is not None:
             self.window_init = (d["window_states"].numpy(), d["window_actions"].numpy())
         lines = episodes_file.read_text().splitlines()
@@ -388,6 +396,13 @@ class Trainer:
             n = min(self.tcfg.batch_episodes, episodes - len(self.episodes))
             steps_before = self.total_steps
             batch = self.fly_episodes(n, chains, explore=True)
+            score = (
+                float(np.mean([e["success"] for e in batch])),
+                float(np.mean([e["return"] for e in batch])),
+            )
+            if self.total_steps > self.cfg.learning_starts and score >= self.best_score:
+                self.best_score = score
+                self.best_actor = {k: v.clone() for k, v in self.agent.actor.state_dict().items()}
             metrics: dict[str, float] = {}
             if (
                 self.total_steps >= self.cfg.learning_starts
@@ -459,6 +474,14 @@ class Trainer:
         """Evaluate deterministically and write ``summary.json``."""
         chains = self._chains()
         evals = self.fly_episodes(self.tcfg.eval_episodes, chains, explore=False, record=False)
+        best_evals = evals
+        if self.best_actor is not None:
+            current = {k: v.clone() for k, v in self.agent.actor.state_dict().items()}
+            self.agent.actor.load_state_dict(self.best_actor)
+            best_evals = self.fly_episodes(
+                self.tcfg.eval_episodes, chains, explore=False, record=False
+            )
+            self.agent.actor.load_state_dict(current)
         w = self.tcfg.success_window
         succ = np.array([e["success"] for e in self.episodes], float)
         first90 = None
@@ -484,6 +507,8 @@ class Trainer:
                 sum(any(e["violations"].values()) for e in self.episodes)
             ),
             "final_success_rate": float(np.mean([e["success"] for e in evals])),
+            "best_actor_success_rate": float(np.mean([e["success"] for e in best_evals])),
+            "best_batch_score": list(self.best_score),
             "eval_violations": {
                 k: int(sum(e["violations"][k] for e in evals)) for k in CONSTRAINT_TYPES
             },
@@ -497,7 +522,8 @@ class Trainer:
 
 
 class LearnedPolicy:
-    """A trained actor flying in the control loop (numpy inference, no exploration noise)."""
+    """A trained actor flying in the control loop (numpy inference, no exploration noise): the
+    checkpoint's best-batch actor when it has one, else its latest."""
 
     def __init__(self, mission: Mission, actor: Any) -> None:
         self.mission = mission
@@ -514,7 +540,7 @@ class LearnedPolicy:
         try:
             n_obs, n_act = int(d["obs_dim"]), int(d["act_dim"])
             actor = Actor(n_obs, n_act, tuple(d["mission"]["td3"]["hidden"]))
-            actor.load_state_dict(d["td3"]["actor"])
+            actor.load_state_dict(d.get("best_actor") or d["td3"]["actor"])
         except (KeyError, RuntimeError, ValueError, TypeError, EOFError) as err:
             raise DataError(
                 f"{p}: not a flightlab training checkpoint ({type(err).__name__})"
