@@ -400,7 +400,8 @@ class Trainer:
                 float(np.mean([e["success"] for e in batch])),
                 float(np.mean([e["return"] for e in batch])),
             )
-            if self.total_steps > self.cfg.learning_starts and score >= self.best_score:
+            # Only batches the actor flew count (not the uniformly random warm-up).
+            if steps_before >= self.cfg.learning_starts and score >= self.best_score:
                 self.best_score = score
                 self.best_actor = {k: v.clone() for k, v in self.agent.actor.state_dict().items()}
             metrics: dict[str, float] = {}
