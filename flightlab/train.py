@@ -242,15 +242,7 @@ class Trainer:
         episodes_file = self.out_dir / "episodes.jsonl"
         if not episodes_file.is_file():
             raise DataError(f"{episodes_file}: missing; the run directory is incomplete")
-        try:
-            self.agent.load_state_dict(d["td3"])
-            self.buffer.load_state_dict(d["buffer"])
-        except (RuntimeError, ValueError, KeyError) as err:
-            raise DataError(f"{path}: does not fit this mission's learner ({err})") from None
-        self.rng.bit_generator.state = d["rng"]
-        torch.set_rng_state(d["torch_rng"])
-        self.total_steps, self.batches = int(d["total_steps"]), int(d["batches"])
-        self.refits, self.wall_s = int(d["refits"]), float(d["wall_s"])
+        self.restore_learner(d, path)
         self.demo_transitions = int(d.get("demo_transitions", 0))
         self.best_actor = d.get("best_actor")
         self.best_score = tuple(d.get("best_score", (-1.0, -float("inf"))))  # type: ignore[assignment]
@@ -259,6 +251,18 @@ class Trainer:
         lines = episodes_file.read_text().splitlines()
         self.episodes = [json.loads(x) for x in lines[: int(d["n_episodes"])]]
         self._rewrite_episodes()
+
+    def restore_learner(self, d: dict, source: Path) -> None:
+        """Networks, optimisers, replay, random state and counters from a loaded checkpoint."""
+        try:
+            self.agent.load_state_dict(d["td3"])
+            self.buffer.load_state_dict(d["buffer"])
+        except (RuntimeError, ValueError, KeyError) as err:
+            raise DataError(f"{source}: does not fit this mission's learner ({err})") from None
+        self.rng.bit_generator.state = d["rng"]
+        torch.set_rng_state(d["torch_rng"])
+        self.total_steps, self.batches = int(d["total_steps"]), int(d["batches"])
+        self.refits, self.wall_s = int(d["refits"]), float(d["wall_s"])
 
     def _rewrite_episodes(self) -> None:
         tmp = self.out_dir / ".episodes.jsonl.tmp"
@@ -603,15 +607,7 @@ def train_from_runs(runs: list[Path], init: Path, out: Path, updates: int | None
         raise ConfigError("--out", f"{out} is not empty (or holds --init); choose a new directory")
     mission = mission_from_data(d["mission"], f"{init}:mission")
     trainer = Trainer(mission, d["arm"], int(d["seed"]), out)
-    try:
-        trainer.agent.load_state_dict(d["td3"])
-        trainer.buffer.load_state_dict(d["buffer"])
-    except (RuntimeError, ValueError, KeyError) as err:
-        raise DataError(f"{init}: does not fit its own mission's learner ({err})") from None
-    trainer.rng.bit_generator.state = d["rng"]
-    torch.set_rng_state(d["torch_rng"])
-    trainer.total_steps, trainer.batches = int(d["total_steps"]), int(d["batches"])
-    trainer.refits, trainer.wall_s = int(d["refits"]), float(d["wall_s"])
+    trainer.restore_learner(d, init)
     added = 0
     for run in runs:
         rec = load_records(run)
