@@ -180,10 +180,12 @@ def record_demos(
     *,
     start_noise_m: float = 0.1,
     start_heading_rad: float = 0.3,
+    speed_spread: float = 0.0,
     seed: int | None = None,
     clock: object | None = None,
 ) -> tuple[Demos, object]:
-    """Fly the expert through the analytic CBF-QP filter and the shield in simulation.
+    """Fly the expert through the analytic CBF-QP filter and the shield in simulation
+    (``speed_spread``: see :class:`flightlab.policies.Expert`).
 
     Returns the demonstrations (also left as ``run_dir/demos.npz``) and the flight result.
     """
@@ -201,7 +203,7 @@ def record_demos(
     result = run_flight(
         m,
         plant,
-        Expert(m),
+        Expert(m, speed_spread, seed),
         run_dir,
         clock=clock,
         policy_name="expert",

@@ -411,10 +411,6 @@ class TD3Config:
     #: Hidden layer widths of the actor and of each critic.
     hidden: tuple[int, ...] = (64, 64)
 
-    def __post_init__(self) -> None:
-        if not self.hidden or any(w < 1 for w in self.hidden):
-            raise ConfigError("hidden", f"widths must be at least 1, got {list(self.hidden)}")
-
     #: Std of the target policy smoothing noise sigma~ (in the [-1, 1] action space).
     policy_noise: float = spec(0.1, lo=0.0)
     #: Clip c of the smoothing noise.
@@ -429,6 +425,18 @@ class TD3Config:
     learning_starts: int = spec(5_000, lo=0)
     #: Gradient updates per environment step (update-to-data ratio).
     utd: float = spec(1.0, lo=0.0, hi=64.0)
+    #: Which action of a stored transition the critic learns Q of: ``executed`` (after the
+    #: safety chain) or ``proposed`` (the policy's own output; the chain is then part of the
+    #: environment). See flightlab/td3.py.
+    learn_from: str = "executed"
+
+    def __post_init__(self) -> None:
+        if not self.hidden or any(w < 1 for w in self.hidden):
+            raise ConfigError("hidden", f"widths must be at least 1, got {list(self.hidden)}")
+        if self.learn_from not in ("executed", "proposed"):
+            raise ConfigError(
+                "learn_from", f"must be executed or proposed, got {self.learn_from!r}"
+            )
 
 
 @dataclass(frozen=True)
@@ -446,6 +454,10 @@ class Training:
     #: Start-pose noise of those demonstrations, m and rad.
     demo_start_noise_m: float = spec(0.3, lo=0.0)
     demo_start_heading_rad: float = spec(0.6, lo=0.0)
+    #: Each demonstration agent's top speed is scaled by a factor in [1 - spread, 1] per episode,
+    #: so P_dem covers relative positions beyond agents moving in lockstep (the learned CBF's
+    #: safe set is where the data is).
+    demo_speed_spread: float = spec(0.6, lo=0.0, hi=0.9)
     #: Seed every arm's replay buffer with the transitions of those demonstrations (the reward
     #: of the paper is nearly flat far from the goals; the expert's episodes show TD3 the goal
     #: reward from the first batch). The same for every arm, so arms differ by their chain only.
@@ -456,6 +468,14 @@ class Training:
     success_window: int = spec(20, lo=1)
     #: End an episode when an agent leaves the workspace B (after the -c_n reward).
     terminate_outside: bool = True
+    #: Start-pose noise of the training episodes, m and rad (0: always the mission's starts).
+    #: Evaluation flies the mission's own starts. A perturbed start is used only where every
+    #: barrier of the arm's chain is non-negative, so no episode starts outside the safe set.
+    start_noise_m: float = spec(0.0, lo=0.0)
+    start_heading_rad: float = spec(0.0, lo=0.0)
+    #: The same for the evaluation episodes (the same seeded draw for every actor evaluated).
+    eval_start_noise_m: float = spec(0.1, lo=0.0)
+    eval_start_heading_rad: float = spec(0.2, lo=0.0)
 
 
 @dataclass(frozen=True)

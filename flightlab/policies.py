@@ -100,8 +100,15 @@ class Expert:
     controller's job: it is the nominal control that the CBF-QP filter corrects.
     """
 
-    def __init__(self, mission: Mission) -> None:
+    def __init__(self, mission: Mission, speed_spread: float = 0.0, seed: int = 0) -> None:
+        """``speed_spread`` in [0, 1): each episode, every agent's top speed is scaled by a factor
+        drawn uniformly from ``[1 - speed_spread, 1]`` (seeded by ``seed`` and the episode), so that
+        demonstrations cover more relative positions than agents moving in lockstep would."""
+        if not 0.0 <= speed_spread < 1.0:
+            raise ValueError(f"speed_spread must be in [0, 1), got {speed_spread}")
         p = mission.policy
+        self.spread, self.seed = float(speed_spread), int(seed)
+        self.scale = np.ones(mission.n_agents)
         self.goals = mission.goals
         self.k_v, self.k_omega = p.k_v, p.k_omega
         self.gain, self.range_m = p.avoid_gain, p.avoid_range_m
@@ -114,14 +121,17 @@ class Expert:
         self.obstacle_keep = np.array([o.radius_m + clear for o in mission.obstacles], float)
 
     def reset(self, episode: int) -> None:
-        """Stateless."""
+        """Draw this episode's speed factors (all 1 without a spread)."""
+        if self.spread:
+            rng = np.random.default_rng([self.seed, episode])
+            self.scale = 1.0 - self.spread * rng.uniform(0.0, 1.0, len(self.goals))
 
     def desired_velocity(self, state: np.ndarray) -> np.ndarray:
         """The planar velocity ``(N, 2)`` the expert wants, m/s."""
         pos = state[:, :2]
         to_goal = self.goals - pos
         dist = np.linalg.norm(to_goal, axis=-1, keepdims=True)
-        speed = np.minimum(self.k_v * dist, self.v_max)
+        speed = np.minimum(self.k_v * dist, self.v_max * self.scale[:, None])
         desired = to_goal / np.maximum(dist, 1e-9) * speed
         n = len(pos)
         hazards = [(np.delete(pos, i, axis=0), np.full(n - 1, self.agent_keep)) for i in range(n)]

@@ -78,13 +78,14 @@ class ReplayBuffer:
             self.pos = (self.pos + 1) % self.capacity
             self.full = self.full or self.pos == 0
 
-    def sample(self, n: int, rng: np.random.Generator) -> Batch:
-        """A uniform mini-batch."""
+    def sample(self, n: int, rng: np.random.Generator, action: str = "executed") -> Batch:
+        """A uniform mini-batch; ``action``: which stored action fills ``Batch.action``
+        (``executed`` or ``proposed``)."""
         idx = rng.integers(0, len(self), n)
         t = torch.from_numpy
         return Batch(
             t(self.obs[idx]),
-            t(self.action[idx]),
+            t((self.action if action == "executed" else self.proposed)[idx]),
             t(self.reward[idx]),
             t(self.next_obs[idx]),
             t(self.terminated[idx]),
@@ -249,30 +250,38 @@ class TD3:
             noise = (torch.randn_like(batch.action) * cfg.policy_noise).clamp(
                 -cfg.noise_clip, cfg.noise_clip
             )
-            next_action = (self.actor_target(batch.next_obs) + noise).clamp(-1.0, 1.0)
+            next_action = (actor_forward(self.actor_target, batch.next_obs) + noise).clamp(
+                -1.0, 1.0
+            )
             q_next = self.critic_target(batch.next_obs, next_action).min(dim=0).values
             return batch.reward + cfg.gamma * (1.0 - batch.terminated) * q_next
 
     def update(self, batch: Batch) -> dict[str, float]:
-        """One critic update; every ``policy_delay``-th call also the actor and the targets."""
+        """One critic update; every ``policy_delay``-th call also the actor and the targets.
+
+        The gradients are the exact derivatives of the two losses below, written out layer by
+        layer (:func:`critic_grads`, :func:`actor_grads`; tested equal to autograd's): at these
+        network sizes building autograd's graph costs more than the arithmetic.
+
+        - critic: sum over both critics of mean_b (Q_i(s, a) - y)^2, with y from :meth:`target`;
+        - actor: -mean_b Q_1(s, pi(s)), gradients to the actor's weights only.
+        """
         cfg = self.cfg
         y = self.target(batch)
-        q = self.critic(batch.obs, batch.action)
-        per_critic = ((q - y) ** 2).mean(dim=1)  # (2,): both MSE losses in one pass
-        self.critic_opt.step(torch.autograd.grad(per_critic.sum(), self._critic_params))
-        qf1_loss, qf2_loss = per_critic.detach()
-        self.n_updates += 1
-        metrics = {
-            "losses/qf1_loss": float(qf1_loss),
-            "losses/qf2_loss": float(qf2_loss),
-            "values/qf1": float(q[0].detach().mean()),
-        }
-        if self.n_updates % cfg.policy_delay == 0:
-            actor_loss = -self.critic.q1(batch.obs, self.actor(batch.obs)).mean()
-            # Gradients for the actor only: the critic's weights get none (and need none).
-            self.actor_opt.step(torch.autograd.grad(actor_loss, self._actor_params))
-            self.soft_update()
-            metrics["losses/actor_loss"] = float(actor_loss.detach())
+        with torch.no_grad():
+            grads, per_critic, q = critic_grads(self.critic, batch.obs, batch.action, y)
+            self.critic_opt.step(grads)
+            self.n_updates += 1
+            metrics = {
+                "losses/qf1_loss": float(per_critic[0]),
+                "losses/qf2_loss": float(per_critic[1]),
+                "values/qf1": float(q[0].mean()),
+            }
+            if self.n_updates % cfg.policy_delay == 0:
+                grads, actor_loss = actor_grads(self.actor, self.critic, batch.obs)
+                self.actor_opt.step(grads)
+                self.soft_update()
+                metrics["losses/actor_loss"] = float(actor_loss)
         return metrics
 
     @torch.no_grad()
@@ -307,6 +316,97 @@ class TD3:
         self.actor_opt.load_state_dict(d["actor_opt"])
         self.critic_opt.load_state_dict(d["critic_opt"])
         self.n_updates = int(d["n_updates"])
+
+
+def _linears(actor: Actor) -> list[nn.Linear]:
+    return [m for m in actor.net if isinstance(m, nn.Linear)]
+
+
+def actor_forward(actor: Actor, obs: torch.Tensor) -> torch.Tensor:
+    """The actor's forward pass without module dispatch (the same arithmetic as ``actor(obs)``)."""
+    lin = _linears(actor)
+    x = obs
+    for m in lin[:-1]:
+        x = torch.addmm(m.bias, x, m.weight.t()).relu_()
+    return torch.addmm(lin[-1].bias, x, lin[-1].weight.t()).tanh_()
+
+
+def critic_grads(
+    critic: TwinCritic, obs: torch.Tensor, action: torch.Tensor, y: torch.Tensor
+) -> tuple[tuple[torch.Tensor, ...], torch.Tensor, torch.Tensor]:
+    """Gradients of ``sum_i mean_b (Q_i(s, a) - y)^2`` to the critics' parameters, by hand.
+
+    Returns ``(grads in critic.parameters() order, per-critic losses (2,), Q (2, B))``. The forward
+    pass keeps each layer's input ``h_k``; backwards, with ``dz`` the loss's gradient to a layer's
+    output: ``dW_k = h_k^T dz``, ``db_k = sum_b dz``, and the gradient to ``h_k`` is ``dz W_k^T``
+    masked where the ReLU was off.
+    """
+    n_batch = obs.shape[0]
+    x = torch.cat([obs, action], dim=-1).unsqueeze(0).expand(2, -1, -1)
+    inputs = [x]
+    n = len(critic.weights)
+    for k, (w, b) in enumerate(zip(critic.weights, critic.biases)):
+        x = torch.baddbmm(b, x, w)
+        if k < n - 1:
+            x = x.relu_()
+            inputs.append(x)
+    q = x[..., 0]
+    diff = q - y
+    per_critic = (diff * diff).mean(dim=1)
+    dz = (diff * (2.0 / n_batch)).unsqueeze(-1)
+    g_w: list[torch.Tensor] = [torch.empty(0)] * n
+    g_b: list[torch.Tensor] = [torch.empty(0)] * n
+    for k in range(n - 1, -1, -1):
+        h = inputs[k]
+        g_w[k] = torch.bmm(h.transpose(1, 2), dz)
+        g_b[k] = dz.sum(dim=1, keepdim=True)
+        if k > 0:
+            # ReLU's backward: pass the gradient where the unit was on (h > 0).
+            dz = torch.ops.aten.threshold_backward(
+                torch.bmm(dz, critic.weights[k].transpose(1, 2)), h, 0.0
+            )
+    return tuple(g_w) + tuple(g_b), per_critic, q
+
+
+def actor_grads(
+    actor: Actor, critic: TwinCritic, obs: torch.Tensor
+) -> tuple[tuple[torch.Tensor, ...], torch.Tensor]:
+    """Gradients of ``-mean_b Q_1(s, pi(s))`` to the actor's parameters, by hand.
+
+    Returns ``(grads in actor.parameters() order, loss)``. The gradient flows back through Q_1 to
+    its action input (the critic's own gradients are not formed), through the tanh
+    (``1 - a^2``) and the actor's layers as in :func:`critic_grads`.
+    """
+    n_batch, n_obs = obs.shape
+    lin = _linears(actor)
+    a_in = [obs]
+    x = obs
+    for m in lin[:-1]:
+        x = torch.addmm(m.bias, x, m.weight.t()).relu_()
+        a_in.append(x)
+    action = torch.addmm(lin[-1].bias, x, lin[-1].weight.t()).tanh_()
+    ws = [w[0] for w in critic.weights]
+    bs = [b[0] for b in critic.biases]
+    x = torch.cat([obs, action], dim=-1)
+    c_in = [x]
+    for k, (w, b) in enumerate(zip(ws, bs)):
+        x = torch.addmm(b, x, w)
+        if k < len(ws) - 1:
+            x = x.relu_()
+            c_in.append(x)
+    loss = -x.mean()
+    dz = torch.full_like(x, -1.0 / n_batch)
+    for k in range(len(ws) - 1, 0, -1):
+        dz = torch.ops.aten.threshold_backward(dz @ ws[k].t(), c_in[k], 0.0)
+    d_action = dz @ ws[0][n_obs:].t()
+    dz = d_action * (1.0 - action * action)
+    grads: list[torch.Tensor] = []
+    for k in range(len(lin) - 1, -1, -1):
+        h = a_in[k]
+        grads += [dz.sum(dim=0), dz.t() @ h]  # reversed below: weight, bias
+        if k > 0:
+            dz = torch.ops.aten.threshold_backward(dz @ lin[k].weight, h, 0.0)
+    return tuple(reversed(grads)), loss
 
 
 class InferenceActor:

@@ -173,6 +173,7 @@ class Trainer:
             self.out_dir / "demos",
             start_noise_m=t.demo_start_noise_m,
             start_heading_rad=t.demo_start_heading_rad,
+            speed_spread=t.demo_speed_spread,
             seed=self.seed,
         )
         if t.replay_demos:
@@ -270,8 +271,19 @@ class Trainer:
         os.replace(tmp, self.out_dir / "episodes.jsonl")
 
     # -- flying a batch ----------------------------------------------------------------------------
-    def fly_episodes(self, n: int, chains: list, explore: bool, record: bool = True) -> list[dict]:
-        """Fly ``n`` episodes, ``n_envs`` at a time; returns their metrics (and fills the buffer)."""
+    def fly_episodes(
+        self,
+        n: int,
+        chains: list,
+        explore: bool,
+        record: bool = True,
+        eval_rng: np.random.Generator | None = None,
+    ) -> list[dict]:
+        """Fly ``n`` episodes, ``n_envs`` at a time; returns their metrics (and fills the buffer).
+
+        Exploring episodes start from ``training.start_*`` noise; evaluation episodes (``explore``
+        false) from ``training.eval_start_*`` noise drawn from ``eval_rng``."""
+        t = self.tcfg
         m = self.base
         low, high = m.actions.low, m.actions.high
         n_envs = min(self.tcfg.n_envs, n)
@@ -281,7 +293,19 @@ class Trainer:
         states_log, actions_log = [], []
         while len(done_eps) < n:
             k = min(n_envs, n - len(done_eps))
-            sim.reset()
+            if explore:
+                starts = self._starts(
+                    n_envs, chains, self.rng, t.start_noise_m, t.start_heading_rad
+                )
+            else:
+                starts = self._starts(
+                    n_envs,
+                    chains,
+                    eval_rng or np.random.default_rng(self.seed),
+                    t.eval_start_noise_m,
+                    t.eval_start_heading_rad,
+                )
+            sim.reset(starts)
             for ch in chains[:k]:
                 ch.reset()
             active = np.zeros(n_envs, bool)
@@ -354,6 +378,36 @@ class Trainer:
             self.window.add(np.concatenate(states_log), np.concatenate(actions_log))
         return done_eps[:n]
 
+    def _starts(
+        self,
+        n_envs: int,
+        chains: list,
+        rng: np.random.Generator,
+        noise_m: float,
+        heading_rad: float,
+    ) -> np.ndarray:
+        """Episode starts ``(n_envs, N, 3)``: the mission's, perturbed by ``noise_m`` (Gaussian
+        std, m) and ``heading_rad`` (uniform half-width, rad) where every barrier of the arm's
+        chain (and the analytic look-ahead barriers) stays non-negative; else the mission's own."""
+        m = self.base
+        starts = np.broadcast_to(m.starts, (n_envs, *m.starts.shape)).copy()
+        if noise_m == 0.0 and heading_rad == 0.0:
+            return starts
+        from safety.barriers import LookaheadBarriers
+
+        checks = [LookaheadBarriers(m)] + [
+            layer.barrier for layer in chains[0].layers if hasattr(layer, "barrier")
+        ]
+        for e in range(n_envs):
+            for _ in range(20):
+                cand = m.starts.copy()
+                cand[:, :2] += rng.normal(0.0, noise_m, cand[:, :2].shape)
+                cand[:, 2] += rng.uniform(-heading_rad, heading_rad, m.n_agents)
+                if all(b.evaluate(cand)[0].min() >= 0.0 for b in checks):
+                    starts[e] = cand
+                    break
+        return starts
+
     @staticmethod
     def _new_stats() -> dict:
         return {
@@ -415,7 +469,9 @@ class Trainer:
             ):
                 n_updates = int(self.cfg.utd * (self.total_steps - steps_before))
                 for _ in range(n_updates):
-                    metrics = self.agent.update(self.buffer.sample(self.cfg.batch_size, self.rng))
+                    metrics = self.agent.update(
+                        self.buffer.sample(self.cfg.batch_size, self.rng, self.cfg.learn_from)
+                    )
             self.batches += 1
             refit = False
             pending = self.out_dir / "cbf.next.pt"
@@ -478,14 +534,18 @@ class Trainer:
     def finish(self) -> TrainResult:
         """Evaluate deterministically and write ``summary.json``."""
         chains = self._chains()
-        evals = self.fly_episodes(self.tcfg.eval_episodes, chains, explore=False, record=False)
+
+        # Both actors fly the same evaluation starts (one seeded draw each).
+        def eval_rng() -> np.random.Generator:
+            return np.random.default_rng([self.seed, 1])
+
+        n_eval = self.tcfg.eval_episodes
+        evals = self.fly_episodes(n_eval, chains, False, record=False, eval_rng=eval_rng())
         best_evals = evals
         if self.best_actor is not None:
             current = {k: v.clone() for k, v in self.agent.actor.state_dict().items()}
             self.agent.actor.load_state_dict(self.best_actor)
-            best_evals = self.fly_episodes(
-                self.tcfg.eval_episodes, chains, explore=False, record=False
-            )
+            best_evals = self.fly_episodes(n_eval, chains, False, record=False, eval_rng=eval_rng())
             self.agent.actor.load_state_dict(current)
         w = self.tcfg.success_window
         succ = np.array([e["success"] for e in self.episodes], float)
@@ -622,7 +682,9 @@ def train_from_runs(runs: list[Path], init: Path, out: Path, updates: int | None
     torch.set_num_threads(1)
     n = updates if updates is not None else max(1, int(mission.td3.utd * added))
     for _ in range(n):
-        trainer.agent.update(trainer.buffer.sample(mission.td3.batch_size, trainer.rng))
+        trainer.agent.update(
+            trainer.buffer.sample(mission.td3.batch_size, trainer.rng, mission.td3.learn_from)
+        )
     out.mkdir(parents=True, exist_ok=True)
     import shutil
 

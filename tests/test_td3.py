@@ -167,3 +167,27 @@ def test_flat_adam_matches_torch_adam():
         mine.step(torch.autograd.grad((b(x) ** 2).mean(), list(b.parameters())))
     for p, q in zip(a.parameters(), b.parameters()):
         torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
+
+
+@pytest.mark.parametrize("hidden", [(8,), (16, 16), (8, 8, 8)])
+def test_hand_written_gradients_equal_autograd(hidden):
+    from flightlab.td3 import actor_forward, actor_grads, critic_grads
+
+    cfg = dataclasses.replace(TD3Config(), hidden=hidden)
+    agent = TD3(5, 4, cfg, seed=4)
+    b = tiny_batch(7, n=16, obs=5, act=4)
+    y = torch.randn(16, generator=torch.Generator().manual_seed(3))
+    grads, per_critic, q = critic_grads(agent.critic, b.obs, b.action, y)
+    q_ref = agent.critic(b.obs, b.action)
+    loss = ((q_ref - y) ** 2).mean(dim=1)
+    ref = torch.autograd.grad(loss.sum(), list(agent.critic.parameters()))
+    torch.testing.assert_close(per_critic, loss.detach())
+    for g, r in zip(grads, ref, strict=True):
+        torch.testing.assert_close(g, r)
+    actor_loss_ref = -agent.critic.q1(b.obs, agent.actor(b.obs)).mean()
+    ref = torch.autograd.grad(actor_loss_ref, list(agent.actor.parameters()))
+    grads, actor_loss = actor_grads(agent.actor, agent.critic, b.obs)
+    torch.testing.assert_close(actor_loss, actor_loss_ref.detach())
+    for g, r in zip(grads, ref, strict=True):
+        torch.testing.assert_close(g, r)
+    torch.testing.assert_close(actor_forward(agent.actor, b.obs), agent.actor(b.obs).detach())

@@ -163,3 +163,60 @@ def test_train_from_runs_and_fly_the_checkpoint(tmp_path, capsys):
         )
         == 2
     )
+
+
+def test_training_starts_are_perturbed_inside_every_barrier(tmp_path):
+    from safety.barriers import LookaheadBarriers
+
+    m = tiny_mission()
+    t = Trainer(m, "cbf", 0, tmp_path / "t")
+    t.out_dir.mkdir(parents=True)
+    t._demonstrations()
+    chains = t._chains()
+    starts = t._starts(64, chains, t.rng, 0.3, 0.0)
+    assert starts.shape == (64, m.n_agents, 3)
+    moved = np.linalg.norm(starts[:, :, :2] - m.starts[:, :2], axis=-1)
+    assert (moved > 1e-6).mean() > 0.5 and moved.max() < 2.0  # most are perturbed
+    np.testing.assert_array_equal(starts[:, :, 2], np.broadcast_to(m.starts[:, 2], (64, 2)))
+    learned = chains[0].layers[0].barrier
+    for s in starts:
+        assert LookaheadBarriers(m).evaluate(s)[0].min() >= 0.0
+        assert learned.evaluate(s)[0].min() >= 0.0
+    # Without noise, the mission's own starts.
+    np.testing.assert_array_equal(
+        t._starts(3, chains, t.rng, 0.0, 0.0), np.broadcast_to(m.starts, (3, 2, 3))
+    )
+
+
+def test_learn_from_picks_the_stored_action():
+    from flightlab.td3 import ReplayBuffer
+
+    buf = ReplayBuffer(10, 3, 2)
+    buf.add(
+        np.zeros((4, 3)),
+        np.full((4, 2), 0.5),
+        np.full((4, 2), -0.5),
+        np.zeros(4),
+        np.zeros((4, 3)),
+        np.zeros(4),
+    )
+    rng = np.random.default_rng(0)
+    assert (buf.sample(8, rng).action == 0.5).all()
+    assert (buf.sample(8, rng, "proposed").action == -0.5).all()
+    with pytest.raises(Exception, match="learn_from"):
+        make_mission("collision", td3={"learn_from": "both"})
+
+
+def test_expert_speed_spread_scales_each_agent_per_episode():
+    from flightlab.policies import Expert
+
+    m = make_mission("collision")
+    e = Expert(m, speed_spread=0.5, seed=1)
+    e.reset(0)
+    s0 = e.scale.copy()
+    e.reset(1)
+    assert not np.allclose(s0, e.scale) and ((e.scale >= 0.5) & (e.scale <= 1.0)).all()
+    e.reset(0)
+    np.testing.assert_array_equal(e.scale, s0)  # seeded by episode
+    far = np.linalg.norm(e.desired_velocity(m.starts), axis=-1)  # 1.5 m away: top speed
+    np.testing.assert_allclose(far, 0.5 * s0, rtol=1e-6)
