@@ -5,10 +5,13 @@ delayed policy and target updates, exploration noise. Actions live in ``[-1, 1]^
 learner and are mapped to the mission's bounds at the edge (:func:`to_action`).
 
 The replay buffer stores the action actually **executed** after the safety chain, and the
-policy's proposal beside it: the transition (s, a, r, s') happened under the executed action, so
-the critic must learn Q of that action (training on the proposal would credit the policy with
-outcomes of actions it did not take); the proposal is kept for diagnostics (how often and how far
-the chain overrides the policy).
+policy's proposal beside it. By default (``td3.learn_from: executed``) the critic learns Q of the
+executed action: the transition (s, a, r, s') happened under it, so Q(s, a) is the plain
+environment's value, shared by every arm and valid for data recorded on real vehicles whatever
+chain flew them. The proposal is kept for diagnostics (how often and how far the chain overrides
+the policy) and as the alternative ``learn_from: proposed``, which treats the chain as part of the
+environment (Q of what the policy asked for; the actor's gradient is then taken where the critic
+has data, at the cost of a Q that holds only for that chain).
 
 Example::
 
@@ -175,49 +178,75 @@ class TwinCritic(nn.Module):
         return x[..., 0]
 
 
-class FlatAdam:
-    """Adam (Kingma & Ba) over a flat parameter list with one ``torch._foreach`` call per line.
+def flatten_parameters(module: nn.Module) -> torch.Tensor:
+    """Move ``module``'s parameters into one contiguous buffer and return it.
 
-    The same arithmetic as ``torch.optim.Adam`` (no weight decay, no amsgrad; tested equal), without
-    its per-step Python machinery, which dominated an update at these network sizes. Gradients are
-    passed in (from ``torch.autograd.grad``), so no ``.grad`` buffers are zeroed or kept.
+    Each parameter becomes a view of the buffer (same order as ``module.parameters()``), so an
+    optimiser step or a soft target update is one operation on the buffer instead of one per
+    parameter; ``state_dict``/``load_state_dict`` work as before.
+    """
+    params = list(module.parameters())
+    flat = torch.cat([p.detach().reshape(-1) for p in params])
+    offset = 0
+    for p in params:
+        n = p.numel()
+        p.data = flat[offset : offset + n].view_as(p)
+        offset += n
+    return flat
+
+
+def views_like(flat: torch.Tensor, params: list[torch.Tensor]) -> list[torch.Tensor]:
+    """Views of ``flat`` shaped like ``params``, in order (for gradients written in place)."""
+    out, offset = [], 0
+    for p in params:
+        out.append(flat[offset : offset + p.numel()].view_as(p))
+        offset += p.numel()
+    return out
+
+
+class FlatAdam:
+    """Adam (Kingma & Ba) over one flat parameter buffer (:func:`flatten_parameters`).
+
+    The same arithmetic as ``torch.optim.Adam`` (no weight decay, no amsgrad; tested equal) in
+    seven tensor operations per step, without its per-parameter Python machinery, which
+    dominated an update at these network sizes. The gradient is passed in as one flat tensor.
     """
 
     def __init__(
         self,
-        params: list[nn.Parameter],
+        params: torch.Tensor,
         lr: float,
         betas: tuple[float, float] = (0.9, 0.999),
         eps: float = 1e-8,
     ) -> None:
-        self.params = list(params)
+        self.params = params
         self.lr, (self.b1, self.b2), self.eps = lr, betas, eps
-        self.m = [torch.zeros_like(p) for p in self.params]
-        self.v = [torch.zeros_like(p) for p in self.params]
+        self.m = torch.zeros_like(params)
+        self.v = torch.zeros_like(params)
+        self._denom = torch.empty_like(params)
         self.t = 0
 
     @torch.no_grad()
-    def step(self, grads: tuple[torch.Tensor, ...]) -> None:
-        """Apply one Adam step with ``grads`` (one per parameter)."""
+    def step(self, grad: torch.Tensor) -> None:
+        """Apply one Adam step with the flat gradient ``grad``."""
         self.t += 1
-        torch._foreach_lerp_(self.m, grads, 1.0 - self.b1)
-        torch._foreach_mul_(self.v, self.b2)
-        torch._foreach_addcmul_(self.v, grads, grads, value=1.0 - self.b2)
+        self.m.lerp_(grad, 1.0 - self.b1)
+        self.v.mul_(self.b2).addcmul_(grad, grad, value=1.0 - self.b2)
         bc1 = 1.0 - self.b1**self.t
         bc2 = 1.0 - self.b2**self.t
-        denom = torch._foreach_sqrt(self.v)
-        torch._foreach_div_(denom, math.sqrt(bc2))
-        torch._foreach_add_(denom, self.eps)
-        torch._foreach_addcdiv_(self.params, self.m, denom, value=-self.lr / bc1)
+        torch.sqrt(self.v, out=self._denom).div_(math.sqrt(bc2)).add_(self.eps)
+        self.params.addcdiv_(self.m, self._denom, value=-self.lr / bc1)
 
     def state_dict(self) -> dict:
         """Moments and step count."""
-        return {"m": [x.clone() for x in self.m], "v": [x.clone() for x in self.v], "t": self.t}
+        return {"m": self.m.clone(), "v": self.v.clone(), "t": self.t}
 
     def load_state_dict(self, d: dict) -> None:
         """Restore from :meth:`state_dict`."""
         with torch.no_grad():
-            for dst, src in zip(self.m + self.v, list(d["m"]) + list(d["v"])):
+            for dst, src in ((self.m, d["m"]), (self.v, d["v"])):
+                if isinstance(src, (list, tuple)):  # written per parameter (older checkpoints)
+                    src = torch.cat([x.reshape(-1) for x in src])
                 dst.copy_(src)
         self.t = int(d["t"])
 
@@ -234,14 +263,19 @@ class TD3:
         self.critic_target = copy.deepcopy(self.critic)
         for p in list(self.actor_target.parameters()) + list(self.critic_target.parameters()):
             p.requires_grad_(False)
-        self._actor_params = list(self.actor.parameters())
-        self._critic_params = list(self.critic.parameters())
-        self.actor_opt = FlatAdam(self._actor_params, cfg.actor_lr)
-        self.critic_opt = FlatAdam(self._critic_params, cfg.critic_lr)
+        # Each network's parameters live in one flat buffer: Adam and the soft update are a few
+        # operations on it, and the gradients are written straight into flat buffers too.
+        self._actor_flat = flatten_parameters(self.actor)
+        self._critic_flat = flatten_parameters(self.critic)
+        self._actor_target_flat = flatten_parameters(self.actor_target)
+        self._critic_target_flat = flatten_parameters(self.critic_target)
+        self._actor_grad = torch.zeros_like(self._actor_flat)
+        self._critic_grad = torch.zeros_like(self._critic_flat)
+        self._actor_grad_views = views_like(self._actor_grad, list(self.actor.parameters()))
+        self._critic_grad_views = views_like(self._critic_grad, list(self.critic.parameters()))
+        self.actor_opt = FlatAdam(self._actor_flat, cfg.actor_lr)
+        self.critic_opt = FlatAdam(self._critic_flat, cfg.critic_lr)
         self.n_updates = 0
-        # Flat parameter lists for the soft update, done with one foreach call per list.
-        self._online = list(self.actor.parameters()) + list(self.critic.parameters())
-        self._target = list(self.actor_target.parameters()) + list(self.critic_target.parameters())
 
     def target(self, batch: Batch) -> torch.Tensor:
         """y = r + gamma (1 - terminated) min_i Q'_i(s', pi'(s') + clip(N(0, sigma~), -c, c))."""
@@ -269,8 +303,10 @@ class TD3:
         cfg = self.cfg
         y = self.target(batch)
         with torch.no_grad():
-            grads, per_critic, q = critic_grads(self.critic, batch.obs, batch.action, y)
-            self.critic_opt.step(grads)
+            _, per_critic, q = critic_grads(
+                self.critic, batch.obs, batch.action, y, out=self._critic_grad_views
+            )
+            self.critic_opt.step(self._critic_grad)
             self.n_updates += 1
             metrics = {
                 "losses/qf1_loss": float(per_critic[0]),
@@ -278,8 +314,10 @@ class TD3:
                 "values/qf1": float(q[0].mean()),
             }
             if self.n_updates % cfg.policy_delay == 0:
-                grads, actor_loss = actor_grads(self.actor, self.critic, batch.obs)
-                self.actor_opt.step(grads)
+                _, actor_loss = actor_grads(
+                    self.actor, self.critic, batch.obs, out=self._actor_grad_views
+                )
+                self.actor_opt.step(self._actor_grad)
                 self.soft_update()
                 metrics["losses/actor_loss"] = float(actor_loss)
         return metrics
@@ -288,8 +326,8 @@ class TD3:
     def soft_update(self) -> None:
         """theta' <- tau theta + (1 - tau) theta' for the actor and the critics."""
         tau = self.cfg.tau
-        torch._foreach_mul_(self._target, 1.0 - tau)
-        torch._foreach_add_(self._target, self._online, alpha=tau)
+        self._actor_target_flat.lerp_(self._actor_flat, tau)
+        self._critic_target_flat.lerp_(self._critic_flat, tau)
 
     def inference_actor(self) -> InferenceActor:
         """A numpy copy of the actor for the control loop."""
@@ -331,15 +369,21 @@ def actor_forward(actor: Actor, obs: torch.Tensor) -> torch.Tensor:
     return torch.addmm(lin[-1].bias, x, lin[-1].weight.t()).tanh_()
 
 
+@torch.no_grad()
 def critic_grads(
-    critic: TwinCritic, obs: torch.Tensor, action: torch.Tensor, y: torch.Tensor
+    critic: TwinCritic,
+    obs: torch.Tensor,
+    action: torch.Tensor,
+    y: torch.Tensor,
+    out: list[torch.Tensor] | None = None,
 ) -> tuple[tuple[torch.Tensor, ...], torch.Tensor, torch.Tensor]:
     """Gradients of ``sum_i mean_b (Q_i(s, a) - y)^2`` to the critics' parameters, by hand.
 
     Returns ``(grads in critic.parameters() order, per-critic losses (2,), Q (2, B))``. The forward
     pass keeps each layer's input ``h_k``; backwards, with ``dz`` the loss's gradient to a layer's
     output: ``dW_k = h_k^T dz``, ``db_k = sum_b dz``, and the gradient to ``h_k`` is ``dz W_k^T``
-    masked where the ReLU was off.
+    masked where the ReLU was off. With ``out`` (tensors shaped like the parameters) the
+    gradients are written there.
     """
     n_batch = obs.shape[0]
     x = torch.cat([obs, action], dim=-1).unsqueeze(0).expand(2, -1, -1)
@@ -354,22 +398,22 @@ def critic_grads(
     diff = q - y
     per_critic = (diff * diff).mean(dim=1)
     dz = (diff * (2.0 / n_batch)).unsqueeze(-1)
-    g_w: list[torch.Tensor] = [torch.empty(0)] * n
-    g_b: list[torch.Tensor] = [torch.empty(0)] * n
+    grads = out if out is not None else [torch.empty_like(p) for p in critic.parameters()]
     for k in range(n - 1, -1, -1):
         h = inputs[k]
-        g_w[k] = torch.bmm(h.transpose(1, 2), dz)
-        g_b[k] = dz.sum(dim=1, keepdim=True)
+        torch.bmm(h.transpose(1, 2), dz, out=grads[k])
+        torch.sum(dz, dim=1, keepdim=True, out=grads[n + k])
         if k > 0:
             # ReLU's backward: pass the gradient where the unit was on (h > 0).
             dz = torch.ops.aten.threshold_backward(
                 torch.bmm(dz, critic.weights[k].transpose(1, 2)), h, 0.0
             )
-    return tuple(g_w) + tuple(g_b), per_critic, q
+    return tuple(grads), per_critic, q
 
 
+@torch.no_grad()
 def actor_grads(
-    actor: Actor, critic: TwinCritic, obs: torch.Tensor
+    actor: Actor, critic: TwinCritic, obs: torch.Tensor, out: list[torch.Tensor] | None = None
 ) -> tuple[tuple[torch.Tensor, ...], torch.Tensor]:
     """Gradients of ``-mean_b Q_1(s, pi(s))`` to the actor's parameters, by hand.
 
@@ -400,13 +444,14 @@ def actor_grads(
         dz = torch.ops.aten.threshold_backward(dz @ ws[k].t(), c_in[k], 0.0)
     d_action = dz @ ws[0][n_obs:].t()
     dz = d_action * (1.0 - action * action)
-    grads: list[torch.Tensor] = []
+    grads = out if out is not None else [torch.empty_like(p) for p in actor.parameters()]
     for k in range(len(lin) - 1, -1, -1):
         h = a_in[k]
-        grads += [dz.sum(dim=0), dz.t() @ h]  # reversed below: weight, bias
+        torch.mm(dz.t(), h, out=grads[2 * k])  # weight (out, in)
+        torch.sum(dz, dim=0, out=grads[2 * k + 1])  # bias
         if k > 0:
             dz = torch.ops.aten.threshold_backward(dz @ lin[k].weight, h, 0.0)
-    return tuple(reversed(grads)), loss
+    return tuple(grads), loss
 
 
 class InferenceActor:

@@ -151,20 +151,21 @@ def test_observation_layout_by_hand():
 
 
 def test_flat_adam_matches_torch_adam():
-    from flightlab.td3 import FlatAdam
+    from flightlab.td3 import FlatAdam, flatten_parameters
 
     torch.manual_seed(0)
     a = torch.nn.Linear(4, 3)
     b = torch.nn.Linear(4, 3)
     b.load_state_dict(a.state_dict())
     ref = torch.optim.Adam(a.parameters(), lr=1e-2)
-    mine = FlatAdam(list(b.parameters()), lr=1e-2)
+    mine = FlatAdam(flatten_parameters(b), lr=1e-2)
     for k in range(25):
         x = torch.randn(16, 4, generator=torch.Generator().manual_seed(k))
         ref.zero_grad()
         (a(x) ** 2).mean().backward()
         ref.step()
-        mine.step(torch.autograd.grad((b(x) ** 2).mean(), list(b.parameters())))
+        grads = torch.autograd.grad((b(x) ** 2).mean(), list(b.parameters()))
+        mine.step(torch.cat([g.reshape(-1) for g in grads]))
     for p, q in zip(a.parameters(), b.parameters()):
         torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
 
@@ -191,3 +192,45 @@ def test_hand_written_gradients_equal_autograd(hidden):
     for g, r in zip(grads, ref, strict=True):
         torch.testing.assert_close(g, r)
     torch.testing.assert_close(actor_forward(agent.actor, b.obs), agent.actor(b.obs).detach())
+
+
+def test_update_equals_a_plain_autograd_td3():
+    """Five updates of TD3.update against TD3 written with autograd and torch.optim.Adam."""
+    import copy
+
+    cfg = dataclasses.replace(TD3Config(), hidden=(16, 16), policy_delay=2, tau=0.05)
+    agent = TD3(5, 4, cfg, seed=5)
+    actor, critic = copy.deepcopy(agent.actor), copy.deepcopy(agent.critic)
+    actor_t, critic_t = copy.deepcopy(agent.actor_target), copy.deepcopy(agent.critic_target)
+    a_opt = torch.optim.Adam(actor.parameters(), lr=cfg.actor_lr)
+    c_opt = torch.optim.Adam(critic.parameters(), lr=cfg.critic_lr)
+    for k in range(5):
+        b = tiny_batch(10 + k, n=32, obs=5, act=4)
+        torch.manual_seed(k)
+        agent.update(b)
+        torch.manual_seed(k)
+        with torch.no_grad():
+            noise = (torch.randn_like(b.action) * cfg.policy_noise).clamp(
+                -cfg.noise_clip, cfg.noise_clip
+            )
+            a2 = (actor_t(b.next_obs) + noise).clamp(-1, 1)
+            y = b.reward + cfg.gamma * (1 - b.terminated) * critic_t(b.next_obs, a2).min(0).values
+        c_opt.zero_grad()
+        ((critic(b.obs, b.action) - y) ** 2).mean(dim=1).sum().backward()
+        c_opt.step()
+        if (k + 1) % 2 == 0:
+            a_opt.zero_grad()
+            (-critic.q1(b.obs, actor(b.obs)).mean()).backward()
+            a_opt.step()
+            with torch.no_grad():
+                for net, tgt in ((actor, actor_t), (critic, critic_t)):
+                    for p, q in zip(net.parameters(), tgt.parameters()):
+                        q.mul_(1 - cfg.tau).add_(cfg.tau * p)
+    for mine, ref in (
+        (agent.actor, actor),
+        (agent.critic, critic),
+        (agent.actor_target, actor_t),
+        (agent.critic_target, critic_t),
+    ):
+        for p, q in zip(mine.parameters(), ref.parameters(), strict=True):
+            torch.testing.assert_close(p, q, rtol=1e-4, atol=1e-6)
