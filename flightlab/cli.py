@@ -1,7 +1,8 @@
 """The ``flightlab`` command line.
 
-``flightlab fly MISSION --backend sim`` flies a mission and writes a run directory;
-``flightlab check MISSION`` validates a mission and prints it fully resolved.
+``flightlab fly MISSION --backend sim`` flies a mission and writes a run directory (with a Rerun
+recording unless ``--rerun off``); ``flightlab replay RUN_DIR`` rebuilds a flight's recording from
+its records; ``flightlab check MISSION`` validates a mission and prints it fully resolved.
 
 Exit codes (see :mod:`flightlab.errors`): 0 completed, 1 internal error, 2 bad input,
 3 completed with safety violations, 4 aborted (vehicles brought to a safe state),
@@ -19,12 +20,16 @@ import sys
 import traceback
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from flightlab import errors
 from flightlab.errors import ConfigError, FlightlabError
 from flightlab.mission import Mission, load_mission
+
+if TYPE_CHECKING:
+    from flightlab.telemetry import RerunTarget
 
 EPILOG = (
     "exit codes: 0 completed, 1 internal error, 2 bad input, 3 completed with safety "
@@ -60,6 +65,50 @@ def _nonneg_float(text: str) -> float:
     if not value >= 0.0:
         raise argparse.ArgumentTypeError(f"must be 0 or more, got {value}")
     return value
+
+
+def _port(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a port number, got {text!r}") from None
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"must be 0 (a free port) to 65535, got {value}")
+    return value
+
+
+def _add_rerun_args(parser: argparse.ArgumentParser, default: str, what: str) -> None:
+    """``--rerun MODE [URL]``, ``--rerun-bind``, ``--rerun-port`` (see flightlab.telemetry)."""
+    from flightlab.telemetry import DEFAULT_RERUN_PORT
+
+    parser.add_argument(
+        "--rerun",
+        nargs="+",
+        metavar="MODE",
+        help=f"Rerun telemetry: save ({what}), serve (also stream live on --rerun-bind:"
+        "--rerun-port), spawn (also open the native viewer, if there is a display), "
+        "connect URL (also stream to a running viewer), off; default " + default,
+    )
+    parser.add_argument(
+        "--rerun-bind",
+        default="127.0.0.1",
+        metavar="IP",
+        help="address a serve stream or a spawned viewer listens on (127.0.0.1)",
+    )
+    parser.add_argument(
+        "--rerun-port",
+        type=_port,
+        default=DEFAULT_RERUN_PORT,
+        help=f"port of a serve stream; 0 picks a free one ({DEFAULT_RERUN_PORT})",
+    )
+
+
+def _rerun_target(args: argparse.Namespace, default: str = "save") -> RerunTarget:
+    from flightlab.telemetry import RerunTarget, check_target
+
+    target = RerunTarget.from_args(args.rerun or [default], args.rerun_bind, args.rerun_port)
+    check_target(target)
+    return target
 
 
 def make_run_dir(root: Path, mission_name: str) -> Path:
@@ -127,8 +176,10 @@ def cmd_fly(args: argparse.Namespace) -> int:
     from flightlab.clock import MonotonicClock
     from flightlab.policies import make_policy
     from flightlab.runner import run_flight
+    from flightlab.telemetry import barrier_for, open_flight_telemetry
 
     mission = _apply_overrides(load_mission(args.mission), args)
+    target = _rerun_target(args)  # a bad URL or a busy port fails before anything is written
     clock = MonotonicClock()
     policy_name = args.policy or mission.policy.type
     policy = make_policy(mission, policy_name)
@@ -155,19 +206,31 @@ def cmd_fly(args: argparse.Namespace) -> int:
                 print(file=sys.stderr)
 
     realtime = args.backend != "sim" or mission.sim.mode == "realtime"
-    result = run_flight(
+    telemetry = open_flight_telemetry(
+        target,
+        run_dir / "recording.rrd",
         mission,
-        plant,
-        policy,
-        run_dir,
-        clock=clock,
-        chain=chain,
-        backend=args.backend,
-        policy_name=policy_name,
-        pacing="realtime" if realtime else "lockstep",
-        progress=progress,
+        chain.names,
+        barrier_for(mission, chain),
+        info={"run_dir": str(run_dir), "backend": args.backend, "policy": policy_name},
     )
+    with telemetry:
+        result = run_flight(
+            mission,
+            plant,
+            policy,
+            run_dir,
+            clock=clock,
+            chain=chain,
+            backend=args.backend,
+            policy_name=policy_name,
+            pacing="realtime" if realtime else "lockstep",
+            progress=progress,
+            telemetry=telemetry,
+        )
     _print_summary(result.summary, run_dir)
+    if telemetry.path is not None:
+        print(f"  recording: {telemetry.path} (open it with: rerun {telemetry.path})")
     if result.outcome == "interrupted":
         return errors.EXIT_INTERRUPTED
     if result.outcome == "aborted":
@@ -367,6 +430,9 @@ def cmd_train(args: argparse.Namespace) -> int:
         out = make_run_dir(
             Path(args.runs_dir), f"{mission.name}-{args.arm.replace('+', '-')}-s{args.seed}"
         )
+    from flightlab.telemetry import open_training_telemetry
+
+    target = _rerun_target(args)
     show = not args.quiet
     trainer = Trainer(
         mission,
@@ -375,7 +441,9 @@ def cmd_train(args: argparse.Namespace) -> int:
         out,
         progress=(lambda line: print(line, file=sys.stderr)) if show else None,
     )
-    result = trainer.run(args.episodes, resume=args.resume)
+    with open_training_telemetry(target, out / "recording.rrd", mission) as telemetry:
+        trainer.telemetry = telemetry
+        result = trainer.run(args.episodes, resume=args.resume)
     s = result.summary
     v = ", ".join(f"{k} {n}" for k, n in s["training_violations"].items() if n) or "none"
     print(
@@ -384,8 +452,27 @@ def cmd_train(args: argparse.Namespace) -> int:
         f"  training violation ticks: {v}\n"
         f"  evaluation success {s['final_success_rate']:.0%}; 90% success after "
         f"{s['episodes_to_90'] if s['episodes_to_90'] is not None else 'never'} episodes\n"
-        f"  run directory: {out} (checkpoint.pt, episodes.jsonl, summary.json)"
+        f"  run directory: {out} (checkpoint.pt, episodes.jsonl, summary.json"
+        f"{', recording.rrd' if telemetry.path else ''})"
     )
+    return errors.EXIT_OK
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    """Rebuild a flight's Rerun recording from its records."""
+    from flightlab.telemetry.replay import replay_run
+
+    target = _rerun_target(args)
+    if target.mode == "off":
+        raise ConfigError("--rerun", "replay needs somewhere to send the recording; not 'off'")
+    done = replay_run(Path(args.run_dir), target, Path(args.out) if args.out else None)
+    print(f"replayed {done['ticks']} ticks and {done['events']} events -> {done['path']}")
+    if target.mode == "serve":
+        import time
+
+        print("serving until Ctrl-C", file=sys.stderr)
+        while True:
+            time.sleep(3600)
     return errors.EXIT_OK
 
 
@@ -423,7 +510,16 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--run-dir", help="exact run directory (must be new or empty)")
     fly.add_argument("--realtime", action="store_true", help="sim: pace by the wall clock")
     fly.add_argument("--quiet", action="store_true", help="no progress line")
+    _add_rerun_args(fly, "save", "recording.rrd in the run directory")
     fly.set_defaults(func=cmd_fly)
+
+    replay = sub.add_parser(
+        "replay", help="rebuild a flight's Rerun recording from its records", epilog=EPILOG
+    )
+    replay.add_argument("run_dir", metavar="RUN_DIR", help="run directory of 'flightlab fly'")
+    replay.add_argument("--out", help="recording to write (default: RUN_DIR/replay.rrd)")
+    _add_rerun_args(replay, "save", "to --out")
+    replay.set_defaults(func=cmd_replay)
 
     demos = sub.add_parser(
         "demos",
@@ -484,6 +580,7 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--init", help="with --from-runs: the training checkpoint to start from")
     train.add_argument("--updates", type=_positive_int, help="with --from-runs: gradient updates")
     train.add_argument("--quiet", action="store_true", help="no progress lines")
+    _add_rerun_args(train, "save", "recording.rrd in the run directory")
     train.set_defaults(func=cmd_train)
 
     check = sub.add_parser("check", help="validate a mission and print it resolved", epilog=EPILOG)

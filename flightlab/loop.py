@@ -10,7 +10,8 @@ safety chain, a watchdog, a recorder and a clock, and never imports a backend. O
 4. the safety chain's layers filter it in order, each returning an action and a reason code;
 5. the watchdog checks the tick's compute time, the state's age, the geofence and the plant's
    health, and may hold a safe command (stop), land or stop the vehicles;
-6. the action is sent with ``plant.command()`` and the whole tick is recorded.
+6. the action is sent with ``plant.command()`` and the whole tick is recorded (and handed to the
+   telemetry, which shows it live and keeps a Rerun recording; see ``flightlab/telemetry``).
 
 Pacing is ``lockstep`` (no sleeping: a simulator steps once per command, as fast as possible) or
 ``realtime`` (each tick starts on the period's grid of the injected clock).
@@ -46,6 +47,7 @@ from flightlab.records import (
 )
 from flightlab.reward import all_at_goal, reward
 from flightlab.summary import SummaryAccumulator
+from flightlab.telemetry import EventFrame, FlightTelemetry, NullTelemetry, TickFrame
 from safety.layers import SafetyChain
 from safety.watchdog import Response, Watchdog, worst
 
@@ -83,6 +85,7 @@ class ControlLoop:
         episodes: int | None = None,
         progress: ProgressFn | None = None,
         starts: StartsFn | None = None,
+        telemetry: FlightTelemetry | None = None,
     ) -> None:
         self.mission = mission
         self.plant = plant
@@ -95,6 +98,7 @@ class ControlLoop:
         self.n_episodes = episodes if episodes is not None else mission.episodes.count
         self.progress = progress
         self.starts = starts
+        self.telemetry = telemetry or NullTelemetry()
         self.acc = SummaryAccumulator(mission, chain.names)
         self._episode = 0
         self._stopped = False
@@ -135,13 +139,17 @@ class ControlLoop:
         return FlightResult(outcome, reason, summary)
 
     def _event(self, kind: str, response: str, agent: int | None, message: str) -> None:
+        t_s = self.clock.now()
         self.recorder.event(
             episode=self._episode,
-            t_s=self.clock.now(),
+            t_s=t_s,
             kind=kind,
             response=response,
             agent=agent,
             message=message,
+        )
+        self.telemetry.event(
+            EventFrame(self.recorder.next_tick, self._episode, t_s, kind, response, agent, message)
         )
 
     def _fly_episode(self, ep: int) -> tuple[Outcome, str]:
@@ -197,7 +205,7 @@ class ControlLoop:
                 plant.command(executed)
                 names = [s.name for s in result.steps if s.intervened]
                 reasons = [s.reason for s in result.steps if s.intervened]
-                rec.tick(
+                tick = rec.tick(
                     episode=ep,
                     step=step,
                     t_s=obs.t_s,
@@ -212,6 +220,22 @@ class ControlLoop:
                     deadline_met=compute_s <= budget,
                     hold=hold,
                     layers=result.steps,
+                )
+                self.telemetry.tick(
+                    TickFrame(
+                        tick,
+                        ep,
+                        step,
+                        obs.t_s,
+                        obs.state,
+                        obs.stamp_s,
+                        proposed,
+                        executed,
+                        tuple(s.reason for s in result.steps),
+                        compute_s,
+                        hold,
+                        TERMINAL_NONE,
+                    )
                 )
                 acc.add_state(obs.state)
                 acc.add_step(
@@ -235,7 +259,7 @@ class ControlLoop:
             return "interrupted", "operator interrupt (Ctrl-C)"
 
     def _terminal_row(self, ep: int, step: int, obs: Any, r: float, terminal: int) -> None:
-        self.recorder.tick(
+        tick = self.recorder.tick(
             episode=ep,
             step=step,
             t_s=obs.t_s,
@@ -249,5 +273,21 @@ class ControlLoop:
             compute_s=0.0,
             deadline_met=True,
             hold=False,
+        )
+        self.telemetry.tick(
+            TickFrame(
+                tick,
+                ep,
+                step,
+                obs.t_s,
+                obs.state,
+                obs.stamp_s,
+                None,
+                None,
+                (),
+                0.0,
+                False,
+                terminal,
+            )
         )
         self.acc.add_state(obs.state)

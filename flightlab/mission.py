@@ -393,6 +393,14 @@ class Telemetry:
     progress: bool = True
     #: Seconds of wall time between commits of the flight records (at most this much is lost).
     commit_every_s: float = spec(1.0, lo=0.0, lo_open=True, hi=60.0)
+    #: Rerun: rate of the world view (positions, headings, radii, links), Hz; at most the
+    #: control rate is used (the time series are logged every tick regardless).
+    rerun_world_hz: float = spec(30.0, lo=0.0, lo_open=True, hi=1000.0)
+    #: Rerun: flight time gathered before the per-tick data is sent in one batch
+    #: (``send_columns``), s; a live viewer lags the flight by at most this.
+    rerun_batch_s: float = spec(0.2, lo=0.0, lo_open=True, hi=10.0)
+    #: Rerun: length of the trail drawn behind each agent, s of flight time.
+    rerun_trail_s: float = spec(5.0, lo=0.0, hi=600.0)
 
 
 @dataclass(frozen=True)

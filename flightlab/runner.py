@@ -18,6 +18,7 @@ from flightlab.mission import Mission
 from flightlab.plant import Plant
 from flightlab.policies import Policy
 from flightlab.records import FlightRecorder, write_json_atomic
+from flightlab.telemetry import FlightTelemetry
 from safety.chain import build_chain
 from safety.layers import SafetyChain
 from safety.watchdog import Watchdog
@@ -36,8 +37,13 @@ def run_flight(
     pacing: Literal["lockstep", "realtime"] = "lockstep",
     progress: ProgressFn | None = None,
     starts: StartsFn | None = None,
+    telemetry: FlightTelemetry | None = None,
 ) -> FlightResult:
-    """Fly ``mission`` on ``plant`` and leave ``mission.json``, records and ``summary.json``."""
+    """Fly ``mission`` on ``plant`` and leave ``mission.json``, records and ``summary.json``.
+
+    ``telemetry`` (default: none) is shown every tick; the caller opens and closes it
+    (:func:`flightlab.telemetry.open_flight_telemetry`).
+    """
     clock = clock or MonotonicClock()
     chain = chain or build_chain(mission)
     run_dir = Path(run_dir)
@@ -64,6 +70,7 @@ def run_flight(
         pacing=pacing,
         progress=progress,
         starts=starts,
+        telemetry=telemetry,
     )
     try:
         result = loop.run(backend=backend, policy=policy_name, run_dir=str(run_dir))

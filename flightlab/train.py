@@ -41,6 +41,7 @@ from flightlab.mission import CbfLayer, Mission, ShieldLayer
 from flightlab.observation import obs_dim, observe
 from flightlab.reward import all_at_goal, outside_workspace, reward
 from flightlab.td3 import TD3, ReplayBuffer, from_action, to_action
+from flightlab.telemetry import NullTrainingTelemetry, TrainingTelemetry
 from safety.chain import build_chain, select_chain
 from safety.constraints import CONSTRAINT_TYPES, SafeZone
 
@@ -156,6 +157,8 @@ class Trainer:
         # policy can collapse after a burst of updates, so the run keeps its best policy too.
         self.best_actor: dict | None = None
         self.best_score: tuple[float, float] = (-1.0, -float("inf"))
+        #: Shows finished episodes and every fit of the learned CBF (``flightlab train --rerun``).
+        self.telemetry: TrainingTelemetry = NullTrainingTelemetry()
 
     # -- set-up ----------------------------------------------------------------------------------
     def _demonstrations(self) -> None:
@@ -388,6 +391,9 @@ class Trainer:
             t0 = time.perf_counter()
             self._demonstrations()
             self.wall_s += time.perf_counter() - t0
+        self.telemetry.episodes(self.episodes)  # a resumed run's earlier episodes
+        if self.arm != "rl":
+            self.telemetry.barrier(self.refits, self.cbf_path)
         from safety.learned import RuntimeWindow
 
         self.window = RuntimeWindow(self.base.learned_cbf.window)
@@ -439,12 +445,14 @@ class Trainer:
                     )
                     self.episodes.append(ep)
                     fh.write(json.dumps(ep) + "\n")
+            self.telemetry.episodes(batch)
             self.save()
             if refit:
                 # The refitted CBF becomes current only once the checkpoint that counts it is on
                 # disk: a kill in between resumes with the old CBF and refits again, once.
                 os.replace(pending, self.cbf_path)
                 chains = self._chains()
+                self.telemetry.barrier(self.refits, self.cbf_path)
             self._report_progress(batch, metrics, refit)
             batches_here += 1
             if stop_after_batches is not None and batches_here >= stop_after_batches:

@@ -1,0 +1,278 @@
+"""Telemetry: what a flight (or a training run) shows live and leaves behind as a Rerun recording.
+
+The control loop knows only the small interface here: once per tick it hands a
+:class:`TickFrame` (what it already has: the observation, the proposed and executed actions, each
+layer's reason code, the tick's compute time) to :meth:`FlightTelemetry.tick`, and every event
+(take-off, watchdog trips, landing, ...) to :meth:`FlightTelemetry.event`. Rerun itself is imported
+only by :mod:`flightlab.telemetry.rerun_log`, and only when telemetry is on; ``--rerun off`` uses
+:class:`NullTelemetry`, which costs one method call per tick.
+
+Where the recording goes is a :class:`RerunTarget`: ``save`` (an ``.rrd`` file), ``serve`` (the
+file, plus a live gRPC stream on ``bind:port``), ``spawn`` (the file, plus a native viewer when a
+display exists; otherwise the file only), ``connect`` (the file, plus a stream to a running viewer
+at ``url``) or ``off``.
+
+Example::
+
+    target = RerunTarget("save")
+    tel = open_flight_telemetry(
+        target, run_dir / "recording.rrd", mission, chain.names, barrier_for(mission, chain)
+    )
+    with tel:
+        result = run_flight(mission, plant, policy, run_dir, chain=chain, telemetry=tel)
+
+The flight records (``records.sqlite``) stay the source of truth: ``flightlab replay RUN_DIR``
+rebuilds the same recording from them (:mod:`flightlab.telemetry.replay`).
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+from typing import TYPE_CHECKING, Any, Protocol, Self
+
+import numpy as np
+
+from flightlab.errors import ConfigError
+
+if TYPE_CHECKING:
+    from flightlab.mission import Mission
+    from safety.barriers import Barrier
+    from safety.layers import SafetyChain
+
+#: What ``--rerun`` accepts.
+RERUN_MODES = ("save", "serve", "spawn", "connect", "off")
+#: rerun's customary port for a viewer's gRPC server.
+DEFAULT_RERUN_PORT = 9876
+
+Announce = Callable[[str], None]
+
+
+def announce_stderr(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
+@dataclass(frozen=True)
+class RerunTarget:
+    """Where a recording goes (``--rerun MODE [URL]``, ``--rerun-bind``, ``--rerun-port``).
+
+    ``bind`` is the address a ``serve`` stream (or a spawned viewer) listens on: loopback unless
+    the operator asks for more. ``port`` 0 picks a free port.
+    """
+
+    mode: str = "save"
+    url: str | None = None
+    bind: str = "127.0.0.1"
+    port: int = DEFAULT_RERUN_PORT
+
+    def __post_init__(self) -> None:
+        if self.mode not in RERUN_MODES:
+            raise ConfigError(
+                "--rerun", f"unknown mode {self.mode!r}; use one of {', '.join(RERUN_MODES)}"
+            )
+        if self.mode == "connect" and not self.url:
+            raise ConfigError(
+                "--rerun",
+                "connect needs the viewer's URL, for example "
+                "'--rerun connect rerun+http://127.0.0.1:9876/proxy'",
+            )
+        if self.mode != "connect" and self.url is not None:
+            raise ConfigError(
+                "--rerun", f"only 'connect' takes a URL; got {self.mode!r} with {self.url!r}"
+            )
+        if not 0 <= self.port <= 65535:
+            raise ConfigError("--rerun-port", f"must be 0 (a free port) to 65535, got {self.port}")
+
+    @classmethod
+    def from_args(cls, values: Sequence[str] | None, bind: str, port: int) -> RerunTarget:
+        """The target of the command line's ``--rerun MODE [URL]`` (default ``save``)."""
+        values = list(values or ["save"])
+        if len(values) > 2:
+            raise ConfigError(
+                "--rerun", f"takes a mode and, for connect, a URL; got {' '.join(values)!r}"
+            )
+        return cls(values[0], values[1] if len(values) == 2 else None, bind, port)
+
+
+@dataclass(frozen=True, slots=True)
+class TickFrame:
+    """One recorded tick, as the loop (or a replay of the records) has it.
+
+    ``state`` is ``(N, 3)`` (x_m, y_m, theta_rad), ``stamp_s`` ``(N,)`` the measurement times,
+    ``proposed`` and ``executed`` ``(N, 2)`` (v m/s, omega rad/s) or ``None`` on a terminal row,
+    ``reasons`` one reason code per chain layer (empty on a terminal row), ``compute_s`` the
+    observe-to-watchdog time, s. ``terminal`` is a ``records.TERMINAL_*`` code.
+    """
+
+    tick: int
+    episode: int
+    step: int
+    t_s: float
+    state: np.ndarray
+    stamp_s: np.ndarray
+    proposed: np.ndarray | None
+    executed: np.ndarray | None
+    reasons: tuple[str, ...]
+    compute_s: float
+    hold: bool
+    terminal: int
+
+
+@dataclass(frozen=True, slots=True)
+class EventFrame:
+    """An event as the flight records hold it: before tick ``tick`` was recorded, at ``t_s``."""
+
+    tick: int
+    episode: int
+    t_s: float
+    kind: str
+    response: str
+    agent: int | None
+    message: str
+
+
+class FlightTelemetry(Protocol):
+    """What the control loop calls. Calls never block on a viewer; they may batch."""
+
+    def tick(self, frame: TickFrame) -> None:
+        """Show one tick."""
+        ...
+
+    def event(self, event: EventFrame) -> None:
+        """Show one event (shown with the tick it belongs to)."""
+        ...
+
+    def close(self) -> None:
+        """Send what is batched and finish the recording (blocks until it is written)."""
+        ...
+
+
+class NullTelemetry:
+    """``--rerun off``: shows nothing, records nothing."""
+
+    path: Path | None = None
+
+    def tick(self, frame: TickFrame) -> None:
+        """Nothing."""
+
+    def event(self, event: EventFrame) -> None:
+        """Nothing."""
+
+    def close(self) -> None:
+        """Nothing."""
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+
+class TrainingTelemetry(Protocol):
+    """What ``flightlab train`` calls between flight batches."""
+
+    def episodes(self, episodes: Sequence[Mapping[str, Any]]) -> None:
+        """Show finished training episodes (the dicts of ``episodes.jsonl``), in order."""
+        ...
+
+    def barrier(self, refit: int, checkpoint: Path) -> None:
+        """Show the learned barrier h of a CBF checkpoint (fit number ``refit``)."""
+        ...
+
+    def close(self) -> None:
+        """Finish the recording."""
+        ...
+
+
+class NullTrainingTelemetry(NullTelemetry):
+    """Training without a recording."""
+
+    def episodes(self, episodes: Sequence[Mapping[str, Any]]) -> None:
+        """Nothing."""
+
+    def barrier(self, refit: int, checkpoint: Path) -> None:
+        """Nothing."""
+
+
+def barrier_for(mission: Mission, chain: SafetyChain | None) -> tuple[Barrier, str]:
+    """The barrier whose values h the recording shows, and a line saying which it is.
+
+    The first CBF layer's barrier (what the filter enforces: analytic look-ahead rows or the
+    learned h); without a CBF layer, the mission's safe zone Z itself (look-ahead 0).
+    """
+    from safety.barriers import LookaheadBarriers
+
+    for name, layer in zip(chain.names if chain else (), chain.layers if chain else ()):
+        barrier = getattr(layer, "barrier", None)
+        if barrier is not None:
+            return barrier, f"h of the barrier of layer {name!r} ({type(barrier).__name__})"
+    return LookaheadBarriers(mission, 0.0), "h of the safe zone Z (no CBF layer in the chain)"
+
+
+def check_target(target: RerunTarget) -> None:
+    """Raise :class:`~flightlab.errors.ConfigError` now if ``target`` cannot work (a malformed
+    or silent ``connect`` URL, a bad ``--rerun-bind``, a ``serve`` port in use), before anything
+    is flown or written. Blocks for at most about a second (``connect`` asks the viewer)."""
+    if target.mode == "off":
+        return
+    from flightlab.telemetry.rerun_log import check_target as check
+
+    check(target)
+
+
+def open_flight_telemetry(
+    target: RerunTarget,
+    path: Path,
+    mission: Mission,
+    layer_names: Sequence[str],
+    barrier: tuple[Barrier, str],
+    *,
+    info: Mapping[str, Any] | None = None,
+    announce: Announce = announce_stderr,
+) -> Any:
+    """Open the recording of one flight (``path``: the ``.rrd`` file) for ``target``.
+
+    ``layer_names`` are the chain's (``SafetyChain.names``), ``barrier`` what
+    :func:`barrier_for` returns. Returns a :class:`FlightTelemetry` that is also a context
+    manager (leaving it closes the recording) and has ``path`` (None when nothing is saved).
+    ``off`` returns :class:`NullTelemetry` without importing rerun. Blocks for at most a few
+    seconds (``spawn`` waits for the viewer to come up, or falls back to ``save``). Raises
+    :class:`~flightlab.errors.ConfigError` as :func:`check_target` does. ``announce`` receives
+    the lines an operator needs (the URL to open, a fallback).
+    """
+    if target.mode == "off":
+        return NullTelemetry()
+    from flightlab.telemetry.rerun_log import RerunFlightLog
+
+    return RerunFlightLog.open(
+        target,
+        Path(path),
+        mission,
+        layer_names,
+        barrier,
+        info=dict(info or {}),
+        announce=announce,
+    )
+
+
+def open_training_telemetry(
+    target: RerunTarget,
+    path: Path,
+    mission: Mission,
+    *,
+    announce: Announce = announce_stderr,
+) -> Any:
+    """Open a training run's recording (per-episode metrics, learned h per refit)."""
+    if target.mode == "off":
+        return NullTrainingTelemetry()
+    from flightlab.telemetry.rerun_log import RerunTrainingLog
+
+    return RerunTrainingLog.open(target, Path(path), mission, announce=announce)
