@@ -446,15 +446,30 @@ class RerunFlightLog(_Closing):
         self._flight_time = 0.0
         self._pending: list[EventFrame] = []
         self._reasons = [""] * len(self.layer_names)
-        self._since_send = 0
-        self._trails: list[deque] = [deque(maxlen=self.trail_len) for _ in range(self.n)]
-        self._rows = {
-            k: _Rows()
-            for k in ("sep", "h", "act", "world", "links", "trails", "text", *self.layer_names)
-        }
+        self._trail = np.zeros((self.n, self.trail_len, 3))
         self.failed: str | None = None
         self.ticks = 0
         self._log_static(m, barrier_note, info)
+        radii = [f"radii:{a}" for a in self.names] if self._rings else []
+        self._rows = {
+            k: _Rows()
+            for k in ("sep", "h", "act", "world", "links", "trails", "text", *radii)
+            + self.layer_names
+        }
+        # Each group of entities is sent on its own tick of the batch period, so that no tick
+        # pays for every send_columns at once (a tick's cost stays flat; see bench_telemetry).
+        self._groups = [
+            ("sep",),
+            ("h",),
+            ("act",),
+            ("world",),
+            ("links",),
+            ("trails",),
+            *((r,) for r in radii),
+            ("text", *self.layer_names),
+        ]
+        g = len(self._groups)
+        self._phase = [(i * self.batch_ticks) // g for i in range(g)]
         rec.send_blueprint(flight_blueprint(m, self.layer_names), make_active=True)
 
     @classmethod
@@ -679,13 +694,14 @@ class RerunFlightLog(_Closing):
             if self.d_max is not None and self.n > 1:
                 strips = np.stack([pos[self.pi], pos[self.pj]], axis=1)
                 rows["links"].add(k, ft, (strips, link_colors(sep, self.d_max)))
-        if f.step == 0:
-            for trail in self._trails:
-                trail.clear()
+            for a, p in zip(self.names if self._rings else (), pos):
+                rows[f"radii:{a}"].add(k, ft, p)
+        if f.step == 0:  # a new episode: the trail starts here (all samples at the start)
+            self._trail[:] = pos[:, None, :]
         if f.step % self.trail_every == 0 or f.terminal != TERMINAL_NONE:
-            for i, trail in enumerate(self._trails):
-                trail.append(pos[i].copy())
-            rows["trails"].add(k, ft, [np.array(t) for t in self._trails])
+            self._trail[:, :-1] = self._trail[:, 1:]
+            self._trail[:, -1] = pos
+            rows["trails"].add(k, ft, self._trail.copy())
         reasons = f.reasons or ("",) * len(self.layer_names)
         for name, prev, now in zip(self.layer_names, self._reasons, reasons):
             if now != prev:
@@ -703,9 +719,11 @@ class RerunFlightLog(_Closing):
                 k, ft, (f"episode {f.episode} ended: {outcome} after {f.step} steps", level)
             )
         self.ticks += 1
-        self._since_send += 1
-        if self._since_send >= self.batch_ticks or f.terminal != TERMINAL_NONE:
-            self._send()
+        if f.terminal != TERMINAL_NONE:
+            self._send(self._groups)  # an episode's end: everything, at once
+        else:
+            phase = self.ticks % self.batch_ticks
+            self._send([grp for grp, at in zip(self._groups, self._phase) if at == phase])
 
     def _take_events(self, tick: int, ft: float) -> None:
         keep = []
@@ -724,39 +742,43 @@ class RerunFlightLog(_Closing):
             )
         self._pending = keep
 
-    def _send(self) -> None:
-        """One ``send_columns`` per entity with rows gathered since the last send."""
+    def _send(self, groups: Sequence[tuple[str, ...]]) -> None:
+        """One ``send_columns`` per entity of ``groups`` with the rows gathered since its last."""
+        for group in groups:
+            for key in group:
+                rows = self._rows[key]
+                if rows.ticks:
+                    self._send_rows(key, rows)
+                    rows.clear()
+
+    def _send_rows(self, key: str, r: _Rows) -> None:
         rec = self.rec
         assert rec is not None
-        self._since_send = 0
-        r = self._rows
-        if r["sep"].ticks:
+        idx = r.indexes()
+        frames = len(r.ticks)
+        if key == "sep":
             rec.send_columns(
                 "series/separation",
-                indexes=r["sep"].indexes(),
-                columns=rr.Scalars.columns(scalars=np.stack(r["sep"].values)),
+                indexes=idx,
+                columns=rr.Scalars.columns(scalars=np.stack(r.values)),
             )
-        if r["h"].ticks:
+        elif key == "h":
             rec.send_columns(
                 "series/barrier",
-                indexes=r["h"].indexes(),
-                columns=rr.Scalars.columns(scalars=np.stack(r["h"].values)),
+                indexes=idx,
+                columns=rr.Scalars.columns(scalars=np.stack(r.values)),
             )
-        if r["act"].ticks:
-            idx = r["act"].indexes()
-            v, w, timing = (np.stack(x) for x in zip(*r["act"].values))
-            rec.send_columns("series/action/v", indexes=idx, columns=rr.Scalars.columns(scalars=v))
-            rec.send_columns(
-                "series/action/omega", indexes=idx, columns=rr.Scalars.columns(scalars=w)
-            )
-            rec.send_columns(
-                "series/timing", indexes=idx, columns=rr.Scalars.columns(scalars=timing)
-            )
-        if r["world"].ticks:
-            idx = r["world"].indexes()
-            frames = len(r["world"].ticks)
-            pos = np.concatenate([p for p, _ in r["world"].values])
-            vec = np.concatenate([h for _, h in r["world"].values])
+        elif key == "act":
+            v, w, timing = (np.stack(x) for x in zip(*r.values))
+            for entity, values in (
+                ("series/action/v", v),
+                ("series/action/omega", w),
+                ("series/timing", timing),
+            ):
+                rec.send_columns(entity, indexes=idx, columns=rr.Scalars.columns(scalars=values))
+        elif key == "world":
+            pos = np.concatenate([p for p, _ in r.values])
+            vec = np.concatenate([h for _, h in r.values])
             parts = [self.n] * frames
             rec.send_columns(
                 "world/agents",
@@ -768,47 +790,42 @@ class RerunFlightLog(_Closing):
                 indexes=idx,
                 columns=rr.Arrows3D.columns(origins=pos, vectors=vec).partition(parts),
             )
-            for i, a in enumerate(self.names if self._rings else ()):
-                rec.send_columns(
-                    f"world/radii/{a}",
-                    indexes=idx,
-                    columns=rr.Transform3D.columns(translation=pos[i :: self.n]),
-                )
-        if r["links"].ticks:
-            strips = np.concatenate([s for s, _ in r["links"].values])
-            cols = np.concatenate([c for _, c in r["links"].values])
+        elif key.startswith("radii:"):
+            rec.send_columns(
+                f"world/radii/{key[6:]}",
+                indexes=idx,
+                columns=rr.Transform3D.columns(translation=np.stack(r.values)),
+            )
+        elif key == "links":
+            # Strips as one (K, 2, 3) array: rerun converts it in one go, not strip by strip.
+            strips = np.concatenate([s for s, _ in r.values])
+            cols = np.concatenate([c for _, c in r.values])
             rec.send_columns(
                 "world/links",
-                indexes=r["links"].indexes(),
-                columns=rr.LineStrips3D.columns(strips=list(strips), colors=cols).partition(
-                    [len(self.pi)] * len(r["links"].ticks)
+                indexes=idx,
+                columns=rr.LineStrips3D.columns(strips=strips, colors=cols).partition(
+                    [len(self.pi)] * frames
                 ),
             )
-        if r["trails"].ticks:
-            strips = [s for frame in r["trails"].values for s in frame]
+        elif key == "trails":
             rec.send_columns(
                 "world/trails",
-                indexes=r["trails"].indexes(),
-                columns=rr.LineStrips3D.columns(strips=strips).partition(
-                    [self.n] * len(r["trails"].ticks)
+                indexes=idx,
+                columns=rr.LineStrips3D.columns(strips=np.concatenate(r.values)).partition(
+                    [self.n] * frames
                 ),
             )
-        for name in self.layer_names:
-            if r[name].ticks:
-                rec.send_columns(
-                    f"layers/{name}",
-                    indexes=r[name].indexes(),
-                    columns=rr.StateChange.columns(state=r[name].values),
-                )
-        if r["text"].ticks:
-            text, level = zip(*r["text"].values)
+        elif key == "text":
+            text, level = zip(*r.values)
             rec.send_columns(
                 "events",
-                indexes=r["text"].indexes(),
+                indexes=idx,
                 columns=rr.TextLog.columns(text=list(text), level=list(level)),
             )
-        for rows in r.values():
-            rows.clear()
+        else:  # a layer's reason codes
+            rec.send_columns(
+                f"layers/{key}", indexes=idx, columns=rr.StateChange.columns(state=r.values)
+            )
 
     def close(self) -> None:
         """Show the events left (landing), send the last batch and write the file's footer."""
@@ -816,7 +833,7 @@ class RerunFlightLog(_Closing):
             return
         try:
             self._take_events(2**62, self._flight_time)
-            self._send()
+            self._send(self._groups)
             rec, self.rec = self.rec, None
             rec.flush(timeout_sec=10.0)
             rec.disconnect()
