@@ -42,16 +42,19 @@ BUDGET_S = 0.010  # 100 Hz
 
 
 class Timed:
-    """Wraps a telemetry object and times every ``tick`` call (s)."""
+    """Wraps a telemetry object and times every ``tick`` call: wall time, and CPU time of this
+    thread (which leaves out the time the OS gave to other processes on this shared machine)."""
 
     def __init__(self, inner):
         self.inner = inner
         self.tick_s: list[float] = []
+        self.tick_cpu_s: list[float] = []
 
     def tick(self, frame):
-        t0 = time.perf_counter()
+        c0, t0 = time.thread_time(), time.perf_counter()
         self.inner.tick(frame)
         self.tick_s.append(time.perf_counter() - t0)
+        self.tick_cpu_s.append(time.thread_time() - c0)
 
     def event(self, event):
         self.inner.event(event)
@@ -89,6 +92,7 @@ def fly(mission, variant, out_dir):
     return {
         "wall_per_tick_s": wall / ticks,
         "tick_s": np.array(timed.tick_s),
+        "tick_cpu_s": np.array(timed.tick_cpu_s),
         "close_s": close_s,
         "bytes": size,
         "ticks": ticks,
@@ -125,6 +129,7 @@ def main() -> int:
             wall = float(np.median([x["wall_per_tick_s"] for x in runs[v]]))
             ticks = runs[v][0]["ticks"]
             all_ticks = np.concatenate([x["tick_s"] for x in runs[v]])
+            cpu = np.concatenate([x["tick_cpu_s"] for x in runs[v]])
             flight_s = ticks / 100.0
             rows.append(
                 (
@@ -136,6 +141,8 @@ def main() -> int:
                     float(np.median(all_ticks)),
                     float(np.percentile(all_ticks, 99)),
                     float(all_ticks.max()),
+                    float(np.median(cpu)),
+                    float(np.percentile(cpu, 99)),
                     float(np.median([x["compute_p99_s"] for x in runs[v]])),
                     float(np.median([x["close_s"] for x in runs[v]])),
                     float(np.median([x["bytes"] for x in runs[v]])) / flight_s,
@@ -143,18 +150,20 @@ def main() -> int:
                 )
             )
     print(
-        "\n| agents | telemetry | loop wall per tick | vs off | added per tick | tick() p50 / p99 "
-        "/ max | p99 / 10 ms budget | tick compute p99 | close (compaction) | file per flight-s |"
+        "\n| agents | telemetry | loop wall per tick | vs off | added per tick | tick() wall p50 "
+        "/ p99 / max | tick() CPU p50 / p99 | CPU p99 / 10 ms budget | tick compute p99 | "
+        "close (compaction) | file per flight-s |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|")
-    for label, v, wall, ratio, added, p50, p99, mx, cp99, close_s, bps, _ in rows:
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for label, v, wall, ratio, added, p50, p99, mx, c50, c99, cp99, close_s, bps, _ in rows:
         tel = "–" if v == "off" else f"{p50 * 1e6:.0f} / {p99 * 1e6:.0f} / {mx * 1e6:.0f} µs"
-        share = "–" if v == "off" else f"{p99 / BUDGET_S:.1%}"
+        cpu = "–" if v == "off" else f"{c50 * 1e6:.0f} / {c99 * 1e6:.0f} µs"
+        share = "–" if v == "off" else f"{c99 / BUDGET_S:.1%}"
         size = "–" if v == "off" else f"{bps / 1024:.0f} KiB"
         close = "–" if v == "off" else f"{close_s:.2f} s"
         print(
             f"| {label} | {v} | {wall * 1e6:.0f} µs | {ratio:.2f}× | {added * 1e6:+.0f} µs | "
-            f"{tel} | {share} | {cp99 * 1e3:.2f} ms | {close} | {size} |"
+            f"{tel} | {cpu} | {share} | {cp99 * 1e3:.2f} ms | {close} | {size} |"
         )
     print(
         f"\n({rows[0][-1]} and {rows[-1][-1]} ticks per flight; medians of {args.repeats} flights)"

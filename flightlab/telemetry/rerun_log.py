@@ -508,7 +508,7 @@ class RerunFlightLog(_Closing):
             strip_colors.append((140, 140, 140))
         rec.log(
             "world/boundary",
-            rr.LineStrips3D(strips, colors=strip_colors, radii=0.008, labels=["B", "B - margin"]),
+            rr.LineStrips3D(strips, colors=strip_colors, radii=0.008),
             static=True,
         )
         if m.obstacles:
