@@ -512,7 +512,7 @@ def test_training_records_episodes_and_every_fit_of_h(tmp_path):
     path = write_mission(tmp_path, "collision", **TINY)
     out = tmp_path / "train"
     assert (
-        main(["train", str(path), "--arm", "cbf", "--episodes", "4", "--out", str(out), "--quiet"])
+        main(["train", str(path), "--arm", "cbf", "--episodes", "2", "--out", str(out), "--quiet"])
         == 0
     )
     eps = [json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()]

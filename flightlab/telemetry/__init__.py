@@ -150,6 +150,30 @@ class FlightTelemetry(Protocol):
         ...
 
 
+class Recording(Protocol):
+    """An open recording: a scope (leaving it closes the recording) and its file."""
+
+    #: The ``.rrd`` file being written, or None when nothing is saved.
+    path: Path | None
+
+    def close(self) -> None:
+        """Finish the recording."""
+        ...
+
+    def __enter__(self) -> Self: ...
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None: ...
+
+
+class FlightRecording(FlightTelemetry, Recording, Protocol):
+    """What :func:`open_flight_telemetry` returns."""
+
+
 class NullTelemetry:
     """``--rerun off``: shows nothing, records nothing."""
 
@@ -190,6 +214,10 @@ class TrainingTelemetry(Protocol):
     def close(self) -> None:
         """Finish the recording."""
         ...
+
+
+class TrainingRecording(TrainingTelemetry, Recording, Protocol):
+    """What :func:`open_training_telemetry` returns."""
 
 
 class NullTrainingTelemetry(NullTelemetry):
@@ -237,12 +265,12 @@ def open_flight_telemetry(
     *,
     info: Mapping[str, Any] | None = None,
     announce: Announce = announce_stderr,
-) -> Any:
+) -> FlightRecording:
     """Open the recording of one flight (``path``: the ``.rrd`` file) for ``target``.
 
     ``layer_names`` are the chain's (``SafetyChain.names``), ``barrier`` what
-    :func:`barrier_for` returns. Returns a :class:`FlightTelemetry` that is also a context
-    manager (leaving it closes the recording) and has ``path`` (None when nothing is saved).
+    :func:`barrier_for` returns. Returns a :class:`FlightRecording`: a telemetry that is also a
+    context manager (leaving it closes the recording) and has ``path`` (None when nothing is saved).
     ``off`` returns :class:`NullTelemetry` without importing rerun. Blocks for at most a few
     seconds (``spawn`` waits for the viewer to come up, or falls back to ``save``). Raises
     :class:`~flightlab.errors.ConfigError` as :func:`check_target` does. ``announce`` receives
@@ -269,7 +297,7 @@ def open_training_telemetry(
     mission: Mission,
     *,
     announce: Announce = announce_stderr,
-) -> Any:
+) -> TrainingRecording:
     """Open a training run's recording (per-episode metrics, learned h per refit)."""
     if target.mode == "off":
         return NullTrainingTelemetry()

@@ -30,11 +30,20 @@ Terminal rows (no action taken) carry separations and h but no action or timing.
 gathered for ``telemetry.rerun_batch_s`` and sent with one ``send_columns`` per entity; the world
 is sampled at ``telemetry.rerun_world_hz`` (at most the control rate). Events are shown on the
 tick they were recorded before, at that tick's flight time, so a replay of the records is equal to
-the live recording.
+the live recording. The entities' sends are spread over the ticks of a batch period, so no tick
+pays for all of them (``bench/bench_telemetry.py`` measures the cost).
+
+Use it through :func:`flightlab.telemetry.open_flight_telemetry`, or directly::
+
+    log = RerunFlightLog.open(RerunTarget("save"), Path("run/recording.rrd"), mission,
+                              chain.names, barrier_for(mission, chain), info={}, announce=print)
+    with log:
+        log.tick(frame)          # per tick: gathers, and sends one group of entities
 """
 
 from __future__ import annotations
 
+import importlib.util
 import ipaddress
 import math
 import os
@@ -70,6 +79,10 @@ SPAWN_TIMEOUT_S = 5.0
 SPAWN_SETTLE_S = 1.0
 #: How long ``connect`` waits for the viewer to answer, s.
 CONNECT_TIMEOUT_S = 1.0
+#: Longest the end of a recording waits for its sinks to take what is queued, s.
+FLUSH_TIMEOUT_S = 10.0
+#: Recordings smaller than this are left uncompacted (compaction costs about 0.1 s).
+COMPACT_MIN_BYTES = 1 << 20
 #: Longest a recording's compaction may take at the end of a flight, s.
 COMPACT_TIMEOUT_S = 120.0
 #: Memory a ``serve`` stream keeps for viewers that connect late.
@@ -209,6 +222,13 @@ def check_target(target: RerunTarget) -> None:
 
 
 def _rerun_executable() -> str | None:
+    """The rerun CLI/viewer binary that rerun-sdk ships (package ``rerun_cli``), called directly
+    rather than through its Python wrapper script (one interpreter start less)."""
+    spec = importlib.util.find_spec("rerun_cli")
+    if spec is not None and spec.origin:
+        binary = Path(spec.origin).with_name("rerun.exe" if os.name == "nt" else "rerun")
+        if binary.is_file():
+            return str(binary)
     beside = Path(sys.executable).with_name("rerun")
     return str(beside) if beside.is_file() else shutil.which("rerun")
 
@@ -301,6 +321,8 @@ def compact(path: Path, announce: Announce) -> None:
     0.2 s per MB): a flight sends small batches to keep a live viewer current, and each is a
     chunk with its own schema, which inflates the file about eight times. On any failure the
     file stays as it is (complete, just larger) and one line says why."""
+    if path.stat().st_size < COMPACT_MIN_BYTES:
+        return
     exe = _rerun_executable()
     tmp = path.with_name(f".{path.name}.optimized")
     try:
@@ -321,6 +343,18 @@ def compact(path: Path, announce: Announce) -> None:
     except (OSError, subprocess.SubprocessError) as err:
         tmp.unlink(missing_ok=True)
         announce(f"rerun: kept {path} uncompacted ({err})")
+
+
+def finish(rec: rr.RecordingStream, path: Path, announce: Announce) -> None:
+    """Flush every sink, write the file's footer and compact it (blocks; a few seconds at most
+    when a live viewer went away: rerun then waits for it before giving up)."""
+    try:
+        rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+    except Exception as err:  # noqa: BLE001 - a live sink failed; the file is still written
+        announce(f"rerun: the live stream did not take everything ({err}); {path} is complete")
+    finally:
+        rec.disconnect()
+    compact(path, announce)
 
 
 class _Rows:
@@ -834,13 +868,11 @@ class RerunFlightLog(_Closing):
         try:
             self._take_events(2**62, self._flight_time)
             self._send(self._groups)
-            rec, self.rec = self.rec, None
-            rec.flush(timeout_sec=10.0)
-            rec.disconnect()
         except Exception as err:  # noqa: BLE001 - reported; the records are complete
             self._fail(err)
             return
-        compact(self.path, self.announce)
+        rec, self.rec = self.rec, None
+        finish(rec, self.path, self.announce)
 
 
 # -- a training run -------------------------------------------------------------------------------
@@ -1004,6 +1036,4 @@ class RerunTrainingLog(_Closing):
         """Write the file's footer."""
         rec, self.rec = self.rec, None
         if rec is not None:
-            rec.flush(timeout_sec=10.0)
-            rec.disconnect()
-            compact(self.path, self.announce)
+            finish(rec, self.path, self.announce)
