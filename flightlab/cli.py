@@ -467,12 +467,6 @@ def cmd_replay(args: argparse.Namespace) -> int:
         raise ConfigError("--rerun", "replay needs somewhere to send the recording; not 'off'")
     done = replay_run(Path(args.run_dir), target, Path(args.out) if args.out else None)
     print(f"replayed {done['ticks']} ticks and {done['events']} events -> {done['path']}")
-    if target.mode == "serve":
-        import time
-
-        print("serving until Ctrl-C", file=sys.stderr)
-        while True:
-            time.sleep(3600)
     return errors.EXIT_OK
 
 

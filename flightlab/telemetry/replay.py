@@ -12,6 +12,7 @@ Example::
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -85,7 +86,8 @@ def replay_run(
 ) -> dict[str, Any]:
     """Rebuild the recording of the flight in ``run_dir`` (default file: ``run_dir/replay.rrd``).
 
-    Returns what was replayed (``ticks``, ``events``, ``path``). Raises
+    Returns what was replayed (``ticks``, ``events``, ``path``). With ``serve`` it blocks until
+    Ctrl-C, so that viewers can connect to the stream. Raises
     :class:`~flightlab.errors.DataError` for a missing or unreadable run directory. A learned
     barrier whose checkpoint is gone is replaced by the safe zone Z (said in one line).
     """
@@ -125,4 +127,12 @@ def replay_run(
             tel.tick(frame)
         for event in events[e:]:
             tel.event(event)
+        if target.mode == "serve":
+            # The stream lives as long as the recording: hold it open for viewers to connect.
+            announce("replay: serving until Ctrl-C")
+            try:
+                while True:
+                    time.sleep(3600.0)
+            except KeyboardInterrupt:
+                pass
     return {"ticks": len(rec.tick), "events": len(events), "path": path}
