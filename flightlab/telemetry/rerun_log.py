@@ -1019,10 +1019,12 @@ class RerunTrainingLog(_Closing):
                 radii=0.5,
             ),
         )
-        pairs = [(ck.dem.z, (20, 20, 20)), (ck.rl.z, (0, 160, 0))]
+        pairs = [(np.asarray(ck.dem.z).reshape(-1, 2), (20, 20, 20))]
+        pairs.append((np.asarray(ck.rl.z).reshape(-1, 2), (0, 160, 0)))
         pts = np.concatenate([px(z) for z, _ in pairs])
         cols = np.concatenate([np.tile(col, (len(z), 1)) for z, col in pairs]).astype(np.uint8)
-        keep = np.random.default_rng(0).permutation(len(pts))[:3000]
+        inside = np.flatnonzero(np.all((pts >= 0) & (pts <= g), axis=1))  # pairs on the image
+        keep = inside[np.random.default_rng(0).permutation(len(inside))[:3000]]
         rec.log("train/barrier/pairs", rr.Points2D(pts[keep], colors=cols[keep], radii=0.4))
         rec.log(
             "train/log",
