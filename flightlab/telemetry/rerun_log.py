@@ -13,8 +13,8 @@ entity                      what                                                
 ``world/goals``             each agent's goal and goal-proximity circle                 static
 ``world/agents``            positions with names and stable colours                     world rate
 ``world/headings``          heading arrows                                              world rate
-``world/radii/<agent>``     rings of radius d_min/2 (two touching = a collision) and    world rate
-                            d_max (the others must stay inside), moved by a transform
+``world/collision``         rings of radius d_min/2 (two touching = a collision)        world rate
+``world/connectivity``      rings of radius d_max (the others must stay inside)         world rate
 ``world/links``             agent pairs, green -> yellow -> red towards d_max           world rate
 ``world/trails``            the last ``telemetry.rerun_trail_s`` of each path           10 Hz
 ``series/separation``       pairwise separations, then d_min and d_max, m               tick
@@ -484,10 +484,9 @@ class RerunFlightLog(_Closing):
         self.failed: str | None = None
         self.ticks = 0
         self._log_static(m, barrier_note, info)
-        radii = [f"radii:{a}" for a in self.names] if self._rings else []
         self._rows = {
             k: _Rows()
-            for k in ("sep", "h", "act", "world", "links", "trails", "text", *radii)
+            for k in ("sep", "h", "act", "world", "rings", "links", "trails", "text")
             + self.layer_names
         }
         # Each group of entities is sent on its own tick of the batch period, so that no tick
@@ -497,9 +496,9 @@ class RerunFlightLog(_Closing):
             ("h",),
             ("act",),
             ("world",),
+            ("rings",),
             ("links",),
             ("trails",),
-            *((r,) for r in radii),
             ("text", *self.layer_names),
         ]
         g = len(self._groups)
@@ -595,21 +594,25 @@ class RerunFlightLog(_Closing):
         rec.log(
             "world/trails", rr.LineStrips3D.from_fields(colors=colors, radii=0.006), static=True
         )
-        rings = [(d / 2, 0.008, 255) for d in [self.d_min] if d is not None]
-        rings += [(d, 0.004, 120) for d in [self.d_max] if d is not None]
-        for i, a in enumerate(self.names if rings else ()):
+        # Rings are flat wireframe cylinders, one instance per agent: per frame only the
+        # centres change, and all agents' rings go in one send.
+        rings = [("world/collision", d / 2, 0.008, 255) for d in [self.d_min] if d is not None]
+        rings += [("world/connectivity", d, 0.004, 120) for d in [self.d_max] if d is not None]
+        for entity, r, width, alpha in rings:
             rec.log(
-                f"world/radii/{a}",
-                rr.LineStrips3D(
-                    [circle((0.0, 0.0), r) for r, _, _ in rings],
-                    radii=[w for _, w, _ in rings],
-                    colors=[(*colors[i], alpha) for _, _, alpha in rings],
+                entity,
+                rr.Cylinders3D.from_fields(
+                    radii=[r] * self.n,
+                    lengths=[0.002] * self.n,
+                    colors=np.column_stack([colors, np.full(self.n, alpha)]),
+                    fill_mode="majorwireframe",
+                    line_radii=width,
                 ),
                 static=True,
             )
         if self.d_max is not None and self.n > 1:
             rec.log("world/links", rr.LineStrips3D.from_fields(radii=0.01), static=True)
-        self._rings = bool(rings)
+        self._rings = [entity for entity, _, _, _ in rings]
         if self.n > 1:
             labels = [f"{self.names[i]}-{self.names[j]}" for i, j in zip(self.pi, self.pj)]
             sep_colors = [
@@ -728,8 +731,8 @@ class RerunFlightLog(_Closing):
             if self.d_max is not None and self.n > 1:
                 strips = np.stack([pos[self.pi], pos[self.pj]], axis=1)
                 rows["links"].add(k, ft, (strips, link_colors(sep, self.d_max)))
-            for a, p in zip(self.names if self._rings else (), pos):
-                rows[f"radii:{a}"].add(k, ft, p)
+            if self._rings:
+                rows["rings"].add(k, ft, pos)
         if f.step == 0:  # a new episode: the trail starts here (all samples at the start)
             self._trail[:] = pos[:, None, :]
         if f.step % self.trail_every == 0 or f.terminal != TERMINAL_NONE:
@@ -824,12 +827,14 @@ class RerunFlightLog(_Closing):
                 indexes=idx,
                 columns=rr.Arrows3D.columns(origins=pos, vectors=vec).partition(parts),
             )
-        elif key.startswith("radii:"):
-            rec.send_columns(
-                f"world/radii/{key[6:]}",
-                indexes=idx,
-                columns=rr.Transform3D.columns(translation=np.stack(r.values)),
-            )
+        elif key == "rings":
+            centres = np.concatenate(r.values)
+            for entity in self._rings:
+                rec.send_columns(
+                    entity,
+                    indexes=idx,
+                    columns=rr.Cylinders3D.columns(centers=centres).partition([self.n] * frames),
+                )
         elif key == "links":
             # Strips as one (K, 2, 3) array: rerun converts it in one go, not strip by strip.
             strips = np.concatenate([s for s, _ in r.values])
