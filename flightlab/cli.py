@@ -84,7 +84,7 @@ def _add_rerun_args(parser: argparse.ArgumentParser, default: str, what: str) ->
     parser.add_argument(
         "--rerun",
         nargs="+",
-        metavar="MODE",
+        metavar=("MODE", "URL"),
         help=f"Rerun telemetry: save ({what}), serve (also stream live on --rerun-bind:"
         "--rerun-port), spawn (also open the native viewer, if there is a display), "
         "connect URL (also stream to a running viewer), off; default " + default,
@@ -99,6 +99,7 @@ def _add_rerun_args(parser: argparse.ArgumentParser, default: str, what: str) ->
         "--rerun-port",
         type=_port,
         default=DEFAULT_RERUN_PORT,
+        metavar="PORT",
         help=f"port of a serve stream; 0 picks a free one ({DEFAULT_RERUN_PORT})",
     )
 
@@ -416,6 +417,7 @@ def cmd_train(args: argparse.Namespace) -> int:
     if not args.mission:
         raise ConfigError("train", "give a MISSION (or --from-runs RUN... --init CHECKPOINT)")
     mission = load_mission(args.mission)
+    target = _rerun_target(args)  # a bad URL or a busy port fails before anything is written
     if args.out:
         out = Path(args.out)
         if out.exists() and not out.is_dir():
@@ -432,7 +434,6 @@ def cmd_train(args: argparse.Namespace) -> int:
         )
     from flightlab.telemetry import open_training_telemetry
 
-    target = _rerun_target(args)
     show = not args.quiet
     trainer = Trainer(
         mission,

@@ -327,7 +327,7 @@ def compact(path: Path, announce: Announce) -> None:
     tmp = path.with_name(f".{path.name}.optimized")
     try:
         if exe is None:
-            raise OSError("the rerun executable is not installed beside this Python")
+            raise OSError("the rerun executable (package rerun_cli) is not installed")
         proc = subprocess.run(
             [exe, "rrd", "optimize", str(path), "-o", str(tmp)],
             stdin=subprocess.DEVNULL,
@@ -407,14 +407,15 @@ class _Closing:
 # -- a flight ---------------------------------------------------------------------------------------
 
 
-def flight_blueprint(mission: Mission, layer_names: Sequence[str]) -> rrb.Blueprint:
-    """World on the left (top-down), key series on the right, events below the world."""
+def flight_blueprint(mission: Mission) -> rrb.Blueprint:
+    """World on the left (seen from above, a little tilted), key series on the right, events
+    below the world."""
     ws = mission.workspace
     cx, cy = (ws.x[0] + ws.x[1]) / 2, (ws.y[0] + ws.y[1]) / 2
     span = max(ws.x[1] - ws.x[0], ws.y[1] - ws.y[0])
     world = rrb.Spatial3DView(
         origin="world",
-        name="World (top-down; drag to orbit)",
+        name="World (drag to orbit, scroll to zoom)",
         eye_controls=rrb.EyeControls3D(
             position=(cx, cy - 0.3 * span, 1.15 * span),
             look_target=(cx, cy, 0.0),
@@ -503,7 +504,7 @@ class RerunFlightLog(_Closing):
         ]
         g = len(self._groups)
         self._phase = [(i * self.batch_ticks) // g for i in range(g)]
-        rec.send_blueprint(flight_blueprint(m, self.layer_names), make_active=True)
+        rec.send_blueprint(flight_blueprint(m), make_active=True)
 
     @classmethod
     def open(
