@@ -223,18 +223,18 @@ class ControlLoop:
                 )
                 self.telemetry.tick(
                     TickFrame(
-                        tick,
-                        ep,
-                        step,
-                        obs.t_s,
-                        obs.state,
-                        obs.stamp_s,
-                        proposed,
-                        executed,
-                        tuple(s.reason for s in result.steps),
-                        compute_s,
-                        hold,
-                        TERMINAL_NONE,
+                        tick=tick,
+                        episode=ep,
+                        step=step,
+                        t_s=obs.t_s,
+                        state=obs.state,
+                        stamp_s=obs.stamp_s,
+                        proposed=proposed,
+                        executed=executed,
+                        reasons=tuple(s.reason for s in result.steps),
+                        compute_s=compute_s,
+                        hold=hold,
+                        terminal=TERMINAL_NONE,
                     )
                 )
                 acc.add_state(obs.state)
@@ -276,18 +276,18 @@ class ControlLoop:
         )
         self.telemetry.tick(
             TickFrame(
-                tick,
-                ep,
-                step,
-                obs.t_s,
-                obs.state,
-                obs.stamp_s,
-                None,
-                None,
-                (),
-                0.0,
-                False,
-                terminal,
+                tick=tick,
+                episode=ep,
+                step=step,
+                t_s=obs.t_s,
+                state=obs.state,
+                stamp_s=obs.stamp_s,
+                proposed=None,
+                executed=None,
+                reasons=(),
+                compute_s=0.0,
+                hold=False,
+                terminal=terminal,
             )
         )
         self.acc.add_state(obs.state)
