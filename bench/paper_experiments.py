@@ -1,6 +1,7 @@
 """The paper's three experiments with its three arms: one command for the whole table and plots.
 
-Run: ``python bench/paper_experiments.py [--episodes 600] [--seeds 0 1 2] [--jobs 2]``.
+Run: ``python bench/paper_experiments.py [--episodes 300] [--seeds 0 1 2] [--jobs 2]``
+(``--replot``: the table and plots again from the finished runs in ``--out``).
 Each (experiment, arm, seed) run is one ``flightlab train`` run on one core (``--jobs`` side by
 side); the table (Markdown, printed and written to ``runs/paper/results.md``) gives per arm the
 total violation ticks during training per constraint type, the final evaluation success rate, the
@@ -40,7 +41,25 @@ def smooth(x: np.ndarray, k: int = 20) -> np.ndarray:
     return np.convolve(x, np.ones(k) / k, mode="valid")
 
 
+#: The constraint each experiment is about (the left panel of its plot); None: every type.
+KEY_CONSTRAINT = {"collision": "collision", "connectivity": "connectivity", "obstacles": None}
+
+
+def violation_ticks(episode: dict, key: str | None) -> int:
+    """An episode's violation ticks of one constraint type (None: of every type)."""
+    v = episode["violations"]
+    return v[key] if key else sum(v.values())
+
+
+def mean_per_episode(eps: list[list[dict]], f) -> np.ndarray:  # noqa: ANN001
+    """``f`` of every episode, averaged over seeds (cut to the shortest run)."""
+    n = min(len(e) for e in eps)
+    return np.mean([[f(x) for x in e[:n]] for e in eps], axis=0)
+
+
 def plots(out: Path, runs: list[dict]) -> list[Path]:
+    """Per experiment: cumulative violation ticks of its constraint (Fig. 3c; disconnections for
+    connectivity, Fig. 4b), return per episode (Fig. 3d, 4b, 5d), training success rate."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -48,7 +67,10 @@ def plots(out: Path, runs: list[dict]) -> list[Path]:
 
     paths = []
     for name in EXPERIMENTS:
-        fig, (ax_v, ax_r) = plt.subplots(1, 2, figsize=(11, 4))
+        if not any(r["mission"] == name for r in runs):
+            continue
+        fig, (ax_v, ax_r, ax_s) = plt.subplots(1, 3, figsize=(15, 4))
+        key = KEY_CONSTRAINT[name]
         for arm, colour in zip(ARMS, ("tab:red", "tab:blue", "tab:green")):
             mine = [r for r in runs if r["mission"] == name and r["arm"] == arm]
             if not mine:
@@ -60,20 +82,24 @@ def plots(out: Path, runs: list[dict]) -> list[Path]:
                 ]
                 for r in mine
             ]
-            n = min(len(e) for e in eps)
-            viol = np.mean([[sum(x["violations"].values()) for x in e[:n]] for e in eps], axis=0)
-            ret = np.mean([[x["return"] for x in e[:n]] for e in eps], axis=0)
+            viol = mean_per_episode(eps, lambda x, k=key: violation_ticks(x, k))
+            ret = mean_per_episode(eps, lambda x: x["return"])
+            succ = mean_per_episode(eps, lambda x: float(x["success"]))
+            n = len(viol)
             ax_v.plot(np.arange(n), np.cumsum(viol), color=colour, label=arm)
             ax_r.plot(np.arange(len(smooth(ret))), smooth(ret), color=colour, label=arm)
-        ax_v.set_title(f"{name}: cumulative violation ticks (mean over seeds)")
-        ax_v.set_xlabel("episode")
+            ax_s.plot(np.arange(len(smooth(succ))), smooth(succ), color=colour, label=arm)
+        what = {"collision": "collision", "connectivity": "disconnection"}.get(name, "violation")
+        ax_v.set_title(f"{name}: cumulative {what} ticks")
         ax_r.set_title(f"{name}: return per episode (20-episode mean)")
-        ax_r.set_xlabel("episode")
-        for ax in (ax_v, ax_r):
+        ax_s.set_title(f"{name}: training success (20-episode mean)")
+        for ax in (ax_v, ax_r, ax_s):
+            ax.set_xlabel("episode (mean over seeds)")
             ax.legend()
+        ax_s.set_ylim(-0.05, 1.05)
         fig.tight_layout()
         p = out / f"{name}.png"
-        fig.savefig(p, dpi=80)
+        fig.savefig(p, dpi=72)
         plt.close(fig)
         paths.append(p)
     return paths
@@ -113,14 +139,27 @@ def table(runs: list[dict]) -> str:
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--episodes", type=int, default=600)
+    ap.add_argument("--episodes", type=int, default=300)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--experiments", nargs="+", default=list(EXPERIMENTS))
     ap.add_argument("--out", default=str(ROOT / "runs" / "paper"))
+    ap.add_argument(
+        "--replot",
+        action="store_true",
+        help="rebuild the table and plots from the finished runs in --out (no training)",
+    )
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.replot:
+        runs = [
+            json.loads((d / "summary.json").read_text()) | {"run_dir": str(d)}
+            for d in sorted(out.iterdir())
+            if (d / "summary.json").is_file()
+        ]
+        finish(out, runs)
+        return
     jobs = [
         (n, a, s, args.episodes, str(out))
         for n in args.experiments
@@ -136,6 +175,10 @@ def main() -> None:
                 f"success {summary['final_success_rate']:.0%}, {summary['wall_s']:.0f} s",
                 flush=True,
             )
+    finish(out, runs)
+
+
+def finish(out: Path, runs: list[dict]) -> None:
     text = table(runs)
     (out / "results.md").write_text(text + "\n")
     (out / "runs.json").write_text(json.dumps(runs, indent=2))
