@@ -22,6 +22,7 @@ from flightlab.plant import Plant
 #: Backend name -> "module:factory". The factory is called as factory(mission, clock, **options).
 BACKENDS: dict[str, str] = {
     "sim": "drivers.sim:SimPlant",
+    "crazyflie": "drivers.crazyflie:CrazyfliePlant",
 }
 
 

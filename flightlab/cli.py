@@ -1,7 +1,8 @@
 """The ``flightlab`` command line.
 
 ``flightlab fly MISSION --backend sim`` flies a mission and writes a run directory;
-``flightlab check MISSION`` validates a mission and prints it fully resolved.
+``flightlab check MISSION`` validates a mission and prints it fully resolved;
+``flightlab vcf --count N --port 0`` serves virtual Crazyflies for ``--backend crazyflie``.
 
 Exit codes (see :mod:`flightlab.errors`): 0 completed, 1 internal error, 2 bad input,
 3 completed with safety violations, 4 aborted (vehicles brought to a safe state),
@@ -132,7 +133,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
     clock = MonotonicClock()
     policy_name = args.policy or mission.policy.type
     policy = make_policy(mission, policy_name)
-    plant = create_plant(args.backend, mission, clock=clock)
+    plant = create_plant(args.backend, mission, clock=clock, **_backend_options(args))
     from safety.chain import build_chain
 
     chain = build_chain(mission)  # loads learned checkpoints: fails before anything is written
@@ -175,6 +176,67 @@ def cmd_fly(args: argparse.Namespace) -> int:
     if result.summary["violation_ticks"] > 0:
         return errors.EXIT_SAFETY_VIOLATION
     return errors.EXIT_OK
+
+
+def _backend_options(args: argparse.Namespace) -> dict[str, object]:
+    """Options of ``flightlab fly`` that go to the plant backend (``--uri``)."""
+    if not args.uri:
+        return {}
+    if args.backend != "crazyflie":
+        raise ConfigError(
+            "--uri",
+            f"the {args.backend} backend takes no URIs; drop --uri or use --backend crazyflie",
+        )
+    return {"uris": [u for u in args.uri.split(",") if u.strip()]}
+
+
+def cmd_vcf(args: argparse.Namespace) -> int:
+    """Serve virtual Crazyflies on UDP until interrupted."""
+    from drivers import vcf
+
+    starts = names = None
+    if args.mission:
+        mission = load_mission(args.mission)
+        if args.count is not None and args.count != mission.n_agents:
+            raise ConfigError(
+                "--count", f"{args.count} vehicles for a mission of {mission.n_agents} agents"
+            )
+        count = mission.n_agents
+        starts = [a.start for a in mission.agents]
+        names = [a.name for a in mission.agents]
+    else:
+        count = args.count or 1
+    if args.fault_agent is not None and args.fault_agent >= count:
+        raise ConfigError("--fault-agent", f"must name one of the {count} vehicles (0-based)")
+    try:
+        faults = vcf.VcfFaults(
+            loss=args.loss,
+            latency_s=args.latency_ms / 1000.0,
+            die_at_s=args.die_at,
+            silent_at_s=args.silent_at,
+            lock_at_s=args.lock_at,
+            mute=args.mute,
+            battery_start_v=args.battery_start,
+            battery_drain_v_per_s=args.battery_drain,
+            seed=args.seed,
+        )
+    except ValueError as err:
+        raise ConfigError("vcf", str(err)) from None
+    vehicles = vcf.vehicles_for(
+        count,
+        starts,
+        names,
+        faults,
+        args.fault_agent,
+        protocol_version=args.protocol_version,
+        auto_arm=args.auto_arm,
+    )
+    try:
+        server = vcf.VcfServer(vehicles, host=args.host, port=args.port)
+        server.start()
+    except OSError as err:
+        raise ConfigError("--port", str(err)) from None
+    return vcf.serve_until_interrupted(server)
 
 
 def cmd_demos(args: argparse.Namespace) -> int:
@@ -423,7 +485,41 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--run-dir", help="exact run directory (must be new or empty)")
     fly.add_argument("--realtime", action="store_true", help="sim: pace by the wall clock")
     fly.add_argument("--quiet", action="store_true", help="no progress line")
+    fly.add_argument(
+        "--uri",
+        help="crazyflie: vehicle URIs, comma-separated, one per agent in order (overrides the "
+        "mission's agents[i].uri), e.g. radio://0/80/2M/E7E7E7E701,udp://127.0.0.1:19850",
+    )
     fly.set_defaults(func=cmd_fly)
+
+    vcf_p = sub.add_parser(
+        "vcf",
+        help="serve virtual Crazyflies over CRTP/UDP (for --backend crazyflie without hardware)",
+        epilog=EPILOG,
+    )
+    vcf_p.add_argument("--count", type=_positive_int, help="number of vehicles (1)")
+    vcf_p.add_argument(
+        "--port", type=int, default=0, help="first UDP port, one per vehicle (0: free ports)"
+    )
+    vcf_p.add_argument("--host", default="127.0.0.1", help="address to bind (127.0.0.1)")
+    vcf_p.add_argument("--mission", help="place the vehicles at this mission's starts")
+    vcf_p.add_argument("--protocol-version", type=int, default=12, help="CRTP protocol (12)")
+    vcf_p.add_argument("--auto-arm", action="store_true", help="arm without a request")
+    vcf_p.add_argument("--fault-agent", type=int, help="apply the fault knobs to this vehicle only")
+    vcf_p.add_argument("--loss", type=_nonneg_float, default=0.0, help="stream packet loss, 0..1")
+    vcf_p.add_argument("--latency-ms", type=_nonneg_float, default=0.0, help="one-way latency, ms")
+    vcf_p.add_argument("--die-at", type=_nonneg_float, help="power off S s after take-off")
+    vcf_p.add_argument("--silent-at", type=_nonneg_float, help="stop answering S s after take-off")
+    vcf_p.add_argument("--lock-at", type=_nonneg_float, help="lock (crash) S s after take-off")
+    vcf_p.add_argument("--mute", action="store_true", help="never answer (a silent peer)")
+    vcf_p.add_argument(
+        "--battery-start", type=_nonneg_float, default=4.15, help="battery at power-on, V (4.15)"
+    )
+    vcf_p.add_argument(
+        "--battery-drain", type=_nonneg_float, default=0.001, help="drain in flight, V/s (0.001)"
+    )
+    vcf_p.add_argument("--seed", type=_seed, default=0, help="seed of the loss draws (0)")
+    vcf_p.set_defaults(func=cmd_vcf)
 
     demos = sub.add_parser(
         "demos",

@@ -386,6 +386,66 @@ class Sim:
 
 
 @dataclass(frozen=True)
+class CrazyflieConfig:
+    """How the Crazyflie backend flies (``drivers/crazyflie.py``); the sim ignores it.
+
+    The unicycle command ``(v, omega)`` becomes, per ``setpoint_mode``: ``hover``, a hover
+    setpoint (body-frame forward speed ``vx = v`` m/s, ``vy = 0``, yaw rate ``degrees(omega)``
+    deg/s counter-clockwise, height ``flight_height_m``); or ``velocity_world``, a world-frame
+    velocity ``v`` along the heading at mid-step (see the backend), the same yaw rate, ``vz = 0``.
+    """
+
+    #: Height of flight above the floor, m (take-off target and every setpoint's height).
+    flight_height_m: float = spec(0.5, lo=0.05, hi=3.0)
+    #: Duration of the high-level commander's take-off and landing, s.
+    takeoff_duration_s: float = spec(2.0, lo=0.1, hi=20.0)
+    land_duration_s: float = spec(2.0, lo=0.1, hi=20.0)
+    #: Speed of the high-level moves that bring the vehicles to their starts, m/s and rad/s.
+    transit_speed_m_s: float = spec(0.3, lo=0.0, lo_open=True, hi=2.0)
+    transit_yaw_rate_rad_s: float = spec(1.0, lo=0.0, lo_open=True, hi=6.0)
+    #: A vehicle this close to its start (m, rad) counts as there.
+    start_tolerance_m: float = spec(0.05, lo=0.0, lo_open=True)
+    start_tolerance_rad: float = spec(0.1, lo=0.0, lo_open=True)
+    #: ``hover`` (body-frame velocity at a fixed height) or ``velocity_world``.
+    setpoint_mode: Literal["hover", "velocity_world"] = "hover"
+    #: Period of the telemetry log block (state estimate, battery, supervisor), ms; the firmware
+    #: counts in units of 10 ms.
+    log_period_ms: int = spec(10, lo=10, hi=2550)
+    #: Connecting every vehicle (link, TOCs, parameter values) must finish within this, s.
+    connect_timeout_s: float = spec(10.0, lo=0.1, hi=120.0)
+    #: No telemetry for this long (s) and the link counts as lost.
+    link_timeout_s: float = spec(0.5, lo=0.02, hi=10.0)
+    #: Directory of cflib's TOC cache (relative to the working directory; null: no cache).
+    cache_dir: str | None = "runs/.cf-toc-cache"
+    #: Arm through the supervisor before take-off (firmware with CRTP protocol 12 or later;
+    #: older firmware gets cflib's legacy arming request).
+    arm: bool = True
+    #: Send the supervisor's emergency-stop keepalive (the firmware then stops the motors 1 s
+    #: after the keepalives stop, also after a clean landing: reboot before the next flight).
+    estop_watchdog: bool = False
+    #: Extra parameters set after connecting: a list of ``[group.name, value]``.
+    params: tuple[tuple[str, float], ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.log_period_ms % 10:
+            raise ConfigError(
+                "log_period_ms",
+                f"must be a multiple of 10 ms (the firmware's unit), got {self.log_period_ms}",
+            )
+        if self.link_timeout_s < 2e-3 * self.log_period_ms:
+            raise ConfigError(
+                "link_timeout_s",
+                f"{self.link_timeout_s} s is less than two log periods "
+                f"({2e-3 * self.log_period_ms} s); raise it or shorten log_period_ms",
+            )
+        for k, (name, _) in enumerate(self.params):
+            if name.count(".") != 1 or not all(name.split(".")):
+                raise ConfigError(
+                    f"params[{k}]", f"{name!r} must be a parameter name like 'group.name'"
+                )
+
+
+@dataclass(frozen=True)
 class Telemetry:
     """What the flight shows and records."""
 
@@ -477,6 +537,7 @@ class Mission:
     policy: Policy = Policy()
     safety: Safety = Safety()
     sim: Sim = Sim()
+    crazyflie: CrazyflieConfig = CrazyflieConfig()
     telemetry: Telemetry = Telemetry()
     learned_cbf: LearnedCbf = LearnedCbf()
     td3: TD3Config = TD3Config()
@@ -491,6 +552,13 @@ class Mission:
                 f"{self.sim.latency_s} s is at least watchdog.stale_hold_s "
                 f"({self.watchdog.stale_hold_s} s): every tick would hold; lower the latency "
                 "or raise the limit",
+            )
+        if 1e-3 * self.crazyflie.log_period_ms >= self.watchdog.stale_hold_s:
+            raise ConfigError(
+                "crazyflie.log_period_ms",
+                f"{self.crazyflie.log_period_ms} ms is at least watchdog.stale_hold_s "
+                f"({self.watchdog.stale_hold_s} s): states would go stale between log packets; "
+                "shorten the period or raise the limit",
             )
         for k, layer in enumerate(self.safety.chain):
             if isinstance(layer, CbfLayer) and layer.barrier == "learned" and not layer.checkpoint:
