@@ -333,7 +333,10 @@ class CrazyfliePlant(Plant):
             raise
 
     def _on_failed(self, link: _Link, message: str) -> None:
-        link.fail_message = str(message).strip().splitlines()[0] if message else "unknown"
+        # cflib's message spans lines (a summary, the exception, a traceback): keep the first
+        # two, on one line.
+        lines = [ln.strip() for ln in str(message or "unknown").splitlines() if ln.strip()]
+        link.fail_message = " ".join(lines[:2])
         link.failed.set()
 
     def _on_lost(self, link: _Link, message: str) -> None:

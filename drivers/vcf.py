@@ -584,7 +584,7 @@ class VirtualCrazyflie:
             out.extend(self._console)
             self._console.clear()
         for block in self._blocks.values():
-            if not block.started or now < block.next_s:
+            if not block.started or now + 1e-9 < block.next_s:
                 continue
             out.append(self._log_packet(block, now))
             block.next_s += block.period_s

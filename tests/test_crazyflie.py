@@ -1,0 +1,390 @@
+"""The Crazyflie backend flown through the real cflib against virtual Crazyflies on free UDP ports.
+
+Nothing of ours stands in for cflib: every test connects cflib's ``udp://`` driver to
+:mod:`drivers.vcf` vehicles (in this process, or the ``flightlab vcf`` command in another one).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import yaml
+
+from drivers import create_plant
+from drivers.vcf import SupervisorState, VcfFaults, VcfServer, vehicles_for
+from flightlab import errors
+from flightlab.cli import main
+from flightlab.mission import load_mission
+from flightlab.records import load_records
+from tests.conftest import ROOT, make_mission, mission_data
+from tests.plant_contract import PlantContract
+
+#: Crazyflie settings that keep the flights of these tests short (the firmware model is unchanged
+#: apart from the vcf's landed hysteresis, shortened where a test says so).
+FAST = {
+    "takeoff_duration_s": 0.3,
+    "land_duration_s": 0.3,
+    "connect_timeout_s": 5.0,
+}
+#: Position tolerance between a crazyflie run and the sim run of the same mission and seed, m:
+#: 95 % of the steps within SIM_MATCH_P95_M, every step within SIM_MATCH_MAX_M. Both integrate the
+#: same exact arcs; they differ by the real-time loop's tick jitter and the telemetry's age (10 ms
+#: log period). Measured on this (shared, busy) machine: 1.2-1.3 cm at most in most runs, one run
+#: at 6.5 cm (a scheduling stall while the CBF was active).
+SIM_MATCH_P95_M = 0.03
+SIM_MATCH_MAX_M = 0.15
+
+
+@pytest.fixture(autouse=True)
+def _toc_cache_in_tmp(tmp_path, monkeypatch):
+    # cflib's TOC cache goes under ~ by default; keep the tests' out of the home directory
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+
+
+def start_vcf(mission, faults=None, fault_agent=None, **options):
+    """An in-process vcf with one vehicle per agent, at the agents' starts."""
+    vehicles = vehicles_for(
+        mission.n_agents,
+        [a.start for a in mission.agents],
+        [a.name for a in mission.agents],
+        faults,
+        fault_agent,
+        **options,
+    )
+    return VcfServer(vehicles).start()
+
+
+def write_mission(tmp_path, name="connectivity", crazyflie=None, **changes):
+    data = mission_data(name)
+    data["crazyflie"] = {**FAST, "cache_dir": str(tmp_path / "toc"), **(crazyflie or {})}
+    data.update(changes)
+    path = tmp_path / f"{name}-cf.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def fly(path, tmp_path, uris, *extra, name="run"):
+    run_dir = tmp_path / name
+    argv = ["fly", str(path), "--backend", "crazyflie", "--uri", ",".join(uris)]
+    code = main([*argv, "--run-dir", str(run_dir), "--quiet", *extra])
+    return code, run_dir
+
+
+def fly_sim(path, tmp_path, *extra, name="sim"):
+    run_dir = tmp_path / name
+    assert main(["fly", str(path), "--run-dir", str(run_dir), "--quiet", *extra]) == 0
+    return run_dir
+
+
+def events(run_dir):
+    return load_records(run_dir).events
+
+
+def summary(run_dir):
+    return json.loads((run_dir / "summary.json").read_text())
+
+
+def compare_with_sim(cf_dir, sim_dir):
+    """Position differences at equal steps (worst agent per step), and the episodes' steps."""
+    a, b = load_records(cf_dir), load_records(sim_dir)
+    diffs = []
+    for ep in sorted(set(b.episode)):
+        sa, sb = a.state[a.episode == ep], b.state[b.episode == ep]
+        n = min(len(sa), len(sb))
+        diffs.append(np.linalg.norm(sa[:n, :, :2] - sb[:n, :, :2], axis=-1).max(axis=1))
+    d = np.concatenate(diffs)
+    return d, [e["steps"] for e in a.episodes], [e["steps"] for e in b.episodes]
+
+
+def assert_matches_sim(d, scale=1.0):
+    p95, worst = float(np.percentile(d, 95)), float(d.max())
+    assert p95 < scale * SIM_MATCH_P95_M and worst < scale * SIM_MATCH_MAX_M, (p95, worst)
+    return p95, worst
+
+
+def on_floor_and_safe(server, k):
+    snap = server.snapshot(k)
+    return not snap["motors_running"] and snap["pose"][2] < 0.05
+
+
+# -- the Plant contract -----------------------------------------------------------------------
+
+
+class TestCrazyflieContract(PlantContract):
+    @pytest.fixture(autouse=True)
+    def _servers(self, tmp_path):
+        self.tmp_path = tmp_path
+        self.servers = []
+        yield
+        for s in self.servers:
+            s.stop()
+
+    def make_plant(self):
+        mission = make_mission(crazyflie={**FAST, "cache_dir": str(self.tmp_path / "toc")})
+        server = start_vcf(mission, landed_hysteresis_s=0.2)
+        self.servers.append(server)
+        return create_plant("crazyflie", mission, uris=server.uris), mission
+
+    def advance(self, plant, dt_s):
+        time.sleep(dt_s)
+
+    def vehicles_safe(self, plant):
+        server = self.servers[-1]
+        deadline = time.monotonic() + 1.0  # a stopped vehicle falls for up to a third of a second
+        while time.monotonic() < deadline:
+            if all(on_floor_and_safe(server, k) for k in range(len(server.vehicles))):
+                return True
+            time.sleep(0.02)
+        return False
+
+
+def test_registry_imports_cflib_only_for_the_crazyflie_backend():
+    code = (
+        "import sys; from drivers import create_plant; from tests.conftest import make_mission; "
+        "create_plant('sim', make_mission()); print('cflib' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    assert out.stdout.strip() == "False", out.stderr
+
+
+def test_uris_come_from_the_mission_or_the_command_line(tmp_path):
+    mission = load_mission(ROOT / "missions" / "obstacles.yaml")
+    plant = create_plant("crazyflie", mission)
+    assert [lk.uri for lk in plant.links] == [a.uri for a in mission.agents]
+    with pytest.raises(errors.ConfigError, match="3 URI"):
+        create_plant("crazyflie", mission, uris=["udp://a:1", "udp://a:2", "udp://a:3"])
+    with pytest.raises(errors.ConfigError, match="share a URI"):
+        create_plant("crazyflie", mission, uris=["udp://a:1", "udp://a:1"])
+    with pytest.raises(errors.ConfigError, match="no uri"):
+        create_plant("crazyflie", make_mission())  # connectivity.yaml has no URIs
+    code = main(
+        ["fly", str(ROOT / "missions" / "connectivity.yaml"), "--uri", "udp://a:1,udp://a:2"]
+    )
+    assert code == errors.EXIT_BAD_INPUT
+
+
+# -- end to end -------------------------------------------------------------------------------
+
+
+def test_obstacles_end_to_end_matches_the_sim(tmp_path):
+    """``fly missions/obstacles.yaml --backend crazyflie`` on two vcfs: the sim's flight, within
+    SIM_MATCH_M, with connect, arm, take-off, land and disarm seen on the vehicles."""
+    mission_path = ROOT / "missions" / "obstacles.yaml"
+    server = start_vcf(load_mission(mission_path))
+    try:
+        t0 = time.monotonic()
+        code, run_dir = fly(mission_path, tmp_path, server.uris, "--episodes", "1")
+        wall = time.monotonic() - t0
+        snaps = [server.snapshot(k) for k in range(2)]
+    finally:
+        server.stop()
+    assert code == errors.EXIT_OK, summary(run_dir)["reason"]
+    s = summary(run_dir)
+    assert s["backend"] == "crazyflie" and s["outcome"] == "completed" and s["success_rate"] == 1.0
+    kinds = [e["kind"] for e in events(run_dir)]
+    assert kinds[0] == "takeoff" and kinds[-1] == "landing", kinds
+    for snap in snaps:  # flown, landed, disarmed by the plant, not locked
+        assert snap["state"] is SupervisorState.PREFLIGHT and not snap["armed"]
+        assert snap["pose"][2] < 0.05 and not snap["motors_running"]
+        assert snap["battery_v"] < 4.15 and snap["params"]["stabilizer.estimator"] == 2
+    sim_dir = fly_sim(mission_path, tmp_path, "--episodes", "1")
+    d, cf_steps, sim_steps = compare_with_sim(run_dir, sim_dir)
+    p95, worst = assert_matches_sim(d)
+    print(
+        f"obstacles: wall {wall:.1f} s, steps {cf_steps} vs sim {sim_steps}, diff p95 {p95:.4f} m, max {worst:.4f} m"
+    )
+    assert abs(cf_steps[0] - sim_steps[0]) <= max(2, 0.03 * sim_steps[0])
+    rec = load_records(run_dir)
+    age = rec.t_s[:, None] - rec.stamp
+    assert np.all(age >= 0.0) and np.percentile(age, 99) < 0.1
+
+
+def test_vcf_command_serves_on_free_ports_and_stops_on_sigterm(tmp_path):
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "flightlab.cli", "vcf", "--count", "2", "--port", "0"],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        lines = [proc.stdout.readline() for _ in range(3)]
+        assert lines[2].startswith("fly with: --uri "), lines
+        uris = lines[2].split("--uri ")[1].strip().split(",")
+        assert len(uris) == 2 and all(u.startswith("udp://127.0.0.1:") for u in uris)
+        assert uris[0] != uris[1] and all(int(u.rsplit(":", 1)[1]) > 0 for u in uris)
+        mission = make_mission(crazyflie={**FAST, "cache_dir": str(tmp_path / "toc")})
+        plant = create_plant("crazyflie", mission, uris=uris)
+        plant.connect()
+        obs = plant.observe()
+        plant.close()
+        np.testing.assert_allclose(obs.state[:, :2], [[0.0, 0.0], [0.0, 0.5]], atol=1e-6)
+        assert np.all(obs.health.link_ok) and np.all(obs.health.battery_v > 4.0)
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=10)
+    assert proc.returncode == 0, err
+
+
+# -- faults ------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("fault", ["silent_at_s", "die_at_s"])
+def test_a_vehicle_that_stops_answering_mid_flight_aborts_and_the_others_land(tmp_path, fault):
+    path = write_mission(tmp_path)
+    server = start_vcf(
+        load_mission(path), VcfFaults(**{fault: 1.5}), fault_agent=0, landed_hysteresis_s=0.3
+    )
+    try:
+        t0 = time.monotonic()
+        code, run_dir = fly(path, tmp_path, server.uris)
+        wall = time.monotonic() - t0
+        other = server.snapshot(1)
+        lost = server.snapshot(0)
+    finally:
+        server.stop()
+    assert code == errors.EXIT_ABORTED
+    s = summary(run_dir)
+    assert s["outcome"] == "aborted" and "agent 0 link lost" in s["reason"]
+    ev = events(run_dir)
+    assert any(e["kind"] == "link_lost" and e["agent"] == 0 for e in ev)
+    assert ev[-1]["kind"] == "landing"  # a graceful landing, not a stop
+    rec = load_records(run_dir)  # records intact: every row readable, the episode closed
+    assert rec.episodes[-1]["outcome"] == "aborted" and rec.terminal[-1] == 3
+    assert len(rec.tick) == s["ticks"] > 10
+    assert other["state"] is not SupervisorState.LOCKED and other["pose"][2] < 0.05
+    assert not other["motors_running"]
+    if fault == "silent_at_s":  # it still heard the landing
+        assert lost["pose"][2] < 0.05 and lost["state"] is not SupervisorState.LOCKED
+    else:
+        assert lost["dead"] and not lost["motors_running"]
+    print(f"{fault}: aborted after {wall:.1f} s wall")
+
+
+def test_a_supervisor_lock_stops_every_vehicle(tmp_path):
+    path = write_mission(tmp_path)
+    server = start_vcf(load_mission(path), VcfFaults(lock_at_s=1.0), fault_agent=1)
+    try:
+        code, run_dir = fly(path, tmp_path, server.uris)
+        snaps = [server.snapshot(k) for k in range(2)]
+    finally:
+        server.stop()
+    assert code == errors.EXIT_ABORTED
+    ev = events(run_dir)
+    assert any(
+        e["kind"] == "vehicle_locked" and e["agent"] == 1 and e["response"] == "stop" for e in ev
+    )
+    assert ev[-1]["kind"] == "stopped"
+    for snap in snaps:  # the emergency stop locks both until a reboot
+        assert snap["state"] is SupervisorState.LOCKED and not snap["motors_running"]
+
+
+def test_a_low_battery_lands_gracefully(tmp_path):
+    path = write_mission(tmp_path)
+    faults = VcfFaults(battery_start_v=3.84, battery_drain_v_per_s=0.02)
+    server = start_vcf(load_mission(path), faults, fault_agent=0, landed_hysteresis_s=0.3)
+    try:
+        code, run_dir = fly(path, tmp_path, server.uris)
+        snaps = [server.snapshot(k) for k in range(2)]
+    finally:
+        server.stop()
+    assert code == errors.EXIT_ABORTED
+    ev = events(run_dir)
+    trip = next(e for e in ev if e["kind"] == "battery_low")
+    assert trip["agent"] == 0 and trip["response"] == "land"
+    assert ev[-1]["kind"] == "landing"
+    for snap in snaps:
+        assert snap["state"] is not SupervisorState.LOCKED and snap["pose"][2] < 0.05
+        assert not snap["armed"]
+
+
+def test_ten_percent_packet_loss_still_flies_the_mission(tmp_path):
+    path = write_mission(tmp_path, episodes={"count": 1, "max_steps": 40})
+    server = start_vcf(load_mission(path), VcfFaults(loss=0.1, seed=3), landed_hysteresis_s=0.3)
+    try:
+        code, run_dir = fly(path, tmp_path, server.uris)
+        sent = [server.snapshot(k)["packets_out"] for k in range(2)]
+    finally:
+        server.stop()
+    assert code == errors.EXIT_OK, summary(run_dir)["reason"]
+    assert summary(run_dir)["watchdog_trips"] == {}
+    sim_dir = fly_sim(path, tmp_path)
+    d, cf_steps, sim_steps = compare_with_sim(run_dir, sim_dir)
+    p95, worst = assert_matches_sim(d, scale=2.0)
+    print(f"10% loss: diff to sim p95 {p95:.4f} m, max {worst:.4f} m, packets sent {sent}")
+    assert cf_steps == sim_steps == [40]
+
+
+def _free_udp_port():
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()  # nothing listens there any more
+    return port
+
+
+def test_connecting_where_nothing_listens_fails_fast_with_a_clear_error(tmp_path, capsys):
+    path = write_mission(tmp_path, crazyflie={"connect_timeout_s": 2.0})
+    uris = [f"udp://127.0.0.1:{_free_udp_port()}", f"udp://127.0.0.1:{_free_udp_port()}"]
+    t0 = time.monotonic()
+    code, run_dir = fly(path, tmp_path, uris)
+    wall = time.monotonic() - t0
+    assert code == errors.EXIT_ABORTED
+    reason = summary(run_dir)["reason"]
+    assert "\n" not in reason and uris[0] in reason and "connection refused" in reason
+    assert f"reason: {reason}" in capsys.readouterr().out
+    assert wall < 2.0 + 3.0
+    print(f"nothing listens: {wall:.2f} s: {reason}")
+
+
+def test_a_peer_that_never_replies_times_out_with_a_clear_error(tmp_path, capsys):
+    path = write_mission(tmp_path, crazyflie={"connect_timeout_s": 1.0})
+    server = start_vcf(load_mission(path), VcfFaults(mute=True), fault_agent=1)
+    try:
+        t0 = time.monotonic()
+        code, run_dir = fly(path, tmp_path, server.uris)
+        wall = time.monotonic() - t0
+    finally:
+        server.stop()
+    assert code == errors.EXIT_ABORTED
+    reason = summary(run_dir)["reason"]
+    assert "\n" not in reason and server.uris[1] in reason and "no reply within 1 s" in reason
+    assert server.uris[0] not in reason  # the one that answered is not blamed
+    assert 1.0 <= wall < 1.0 + 3.0
+    print(f"silent peer: {wall:.2f} s: {reason}")
+
+
+def test_sigint_twice_stops_the_motors(tmp_path):
+    """The first Ctrl-C lands; a second one during the landing stops the motors at once."""
+    path = write_mission(tmp_path, crazyflie={"land_duration_s": 3.0})
+    server = start_vcf(load_mission(path))
+    env = {**os.environ, "HOME": str(tmp_path / "home")}
+    argv = [sys.executable, "-m", "flightlab.cli", "fly", str(path), "--backend", "crazyflie"]
+    argv += ["--uri", ",".join(server.uris), "--run-dir", str(tmp_path / "run"), "--quiet"]
+    try:
+        proc = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.PIPE, text=True)
+        deadline = time.monotonic() + 30
+        while server.snapshot(0)["state"] is not SupervisorState.FLYING:
+            assert time.monotonic() < deadline and proc.poll() is None
+            time.sleep(0.05)
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGINT)  # land
+        while server.snapshot(0)["pose"][2] > 0.45:  # the landing has begun
+            assert time.monotonic() < deadline and proc.poll() is None
+            time.sleep(0.02)
+        proc.send_signal(signal.SIGINT)  # stop now
+        proc.communicate(timeout=20)
+        snaps = [server.snapshot(k) for k in range(2)]
+    finally:
+        server.stop()
+    assert proc.returncode == errors.EXIT_INTERRUPTED
+    for snap in snaps:
+        assert snap["state"] is SupervisorState.LOCKED and not snap["motors_running"]
