@@ -99,6 +99,22 @@ LOG_VARIABLES = (
     ("supervisor.info", "uint16_t"),
 )
 
+
+def velocity_world_setpoint(
+    v_m_s: float, omega_rad_s: float, theta_rad: float, dt_s: float
+) -> tuple[float, float]:
+    """World-frame velocity ``(vx, vy)`` m/s that, held for ``dt_s`` while the yaw turns at
+    ``omega_rad_s``, ends where the unicycle's exact arc from heading ``theta_rad`` ends.
+
+    The arc's chord points along the mid-step heading ``theta + omega dt / 2`` and is
+    ``v dt sinc(omega dt / 2)`` long (``sinc(a) = sin(a) / a``).
+    """
+    half = 0.5 * omega_rad_s * dt_s
+    sinc = 1.0 - half * half / 6.0 if abs(half) < 1e-4 else math.sin(half) / half
+    speed = v_m_s * sinc
+    return speed * math.cos(theta_rad + half), speed * math.sin(theta_rad + half)
+
+
 _drivers_ready = False
 _drivers_lock = threading.Lock()
 
@@ -632,15 +648,10 @@ class CrazyfliePlant(Plant):
             v, w = (float(a) for a in action[lk.index])
             yawrate_deg_s = math.degrees(w)
             if world:
-                half = 0.5 * w * self.dt_s
-                sinc = 1.0 - half * half / 6.0 if abs(half) < 1e-4 else math.sin(half) / half
-                heading = float(state[lk.index, 2]) + half
-                speed = v * sinc
+                vx, vy = velocity_world_setpoint(v, w, float(state[lk.index, 2]), self.dt_s)
                 z = self._telemetry(lk)[0][2]
-                vz = max(-0.2, min(0.2, h - z)) if math.isfinite(z) else 0.0
-                lk.cf.commander.send_velocity_world_setpoint(
-                    speed * math.cos(heading), speed * math.sin(heading), vz, yawrate_deg_s
-                )
+                vz = max(-0.2, min(0.2, h - z)) if math.isfinite(z) else 0.0  # back to height
+                lk.cf.commander.send_velocity_world_setpoint(vx, vy, vz, yawrate_deg_s)
             else:
                 lk.cf.commander.send_hover_setpoint(v, 0.0, yawrate_deg_s, h)
         self._streaming = True
@@ -713,8 +724,23 @@ class CrazyfliePlant(Plant):
             if lk.cf is None:
                 continue
             lk.closing = True
-            t = threading.Thread(target=lk.cf.close_link, name=f"cf-close-{lk.name}", daemon=True)
+            t = threading.Thread(target=_close, args=(lk.cf,), name=f"cf-close-{lk.name}")
+            t.daemon = True
             t.start()
             threads.append(t)
         for t in threads:
             t.join(timeout=3.0)
+
+
+def _close(cf: Crazyflie) -> None:
+    """Close one link, quickly.
+
+    cflib 0.1.34's ``close_link`` stops the link driver first and then waits up to 1 s for its
+    packet thread, which wakes only when a packet arrives; stopping that thread first, while the
+    telemetry still flows, lets it end within one log period.
+    """
+    incoming = getattr(cf, "incoming", None)
+    if incoming is not None and incoming.is_alive() and cf.link is not None:
+        incoming.stop()
+        incoming.join(timeout=0.2)
+    cf.close_link()

@@ -20,7 +20,7 @@ import yaml
 
 from drivers import create_plant
 from drivers.vcf import SupervisorState, VcfFaults, VcfServer, vehicles_for
-from flightlab import errors
+from flightlab import dynamics, errors
 from flightlab.cli import main
 from flightlab.mission import load_mission
 from flightlab.records import load_records
@@ -171,6 +171,18 @@ def test_uris_come_from_the_mission_or_the_command_line(tmp_path):
     assert code == errors.EXIT_BAD_INPUT
 
 
+def test_velocity_world_mapping_ends_on_the_unicycle_arc():
+    from drivers.crazyflie import velocity_world_setpoint
+
+    rng = np.random.default_rng(1)
+    for _ in range(200):
+        th, v, w, dt = rng.uniform(-np.pi, np.pi), rng.uniform(0, 0.5), rng.uniform(-2, 2), 0.05
+        vx, vy = velocity_world_setpoint(v, w, th, dt)
+        want = dynamics.step(np.array([0.0, 0.0, th]), np.array([v, w]), dt)
+        np.testing.assert_allclose([vx * dt, vy * dt], want[:2], atol=1e-12)
+    assert velocity_world_setpoint(0.3, 0.0, 0.0, 0.05) == (0.3, 0.0)
+
+
 # -- end to end -------------------------------------------------------------------------------
 
 
@@ -205,6 +217,40 @@ def test_obstacles_end_to_end_matches_the_sim(tmp_path):
     rec = load_records(run_dir)
     age = rec.t_s[:, None] - rec.stamp
     assert np.all(age >= 0.0) and np.percentile(age, 99) < 0.1
+
+
+@pytest.mark.parametrize("mode", ["velocity_world"])
+def test_world_velocity_setpoints_fly_the_sims_flight_too(tmp_path, mode):
+    path = write_mission(
+        tmp_path, crazyflie={"setpoint_mode": mode}, episodes={"count": 1, "max_steps": 40}
+    )
+    server = start_vcf(load_mission(path), landed_hysteresis_s=0.3)
+    try:
+        code, run_dir = fly(path, tmp_path, server.uris)
+        z = [server.snapshot(k)["pose"][2] for k in range(2)]
+    finally:
+        server.stop()
+    assert code == errors.EXIT_OK, summary(run_dir)["reason"]
+    d, cf_steps, sim_steps = compare_with_sim(run_dir, fly_sim(path, tmp_path))
+    p95, worst = assert_matches_sim(d)
+    print(f"{mode}: diff to sim p95 {p95:.4f} m, max {worst:.4f} m")
+    assert cf_steps == sim_steps and max(z) < 0.05
+
+
+def test_legacy_firmware_arms_and_stops_through_cflibs_fallbacks(tmp_path):
+    mission = make_mission(crazyflie={**FAST, "cache_dir": str(tmp_path / "toc")})
+    server = start_vcf(mission, protocol_version=11)
+    try:
+        plant = create_plant("crazyflie", mission, uris=server.uris)
+        with pytest.warns(UserWarning, match="protocol version 12"):
+            plant.connect()
+            plant.arm()  # the platform port's arming request
+            assert all(server.snapshot(k)["armed"] for k in range(2))
+            plant.emergency_stop("test")  # the localization port's emergency stop
+        plant.close()
+        assert all(server.snapshot(k)["state"] is SupervisorState.LOCKED for k in range(2))
+    finally:
+        server.stop()
 
 
 def test_vcf_command_serves_on_free_ports_and_stops_on_sigterm(tmp_path):
