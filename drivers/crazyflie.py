@@ -83,8 +83,19 @@ BIT_TUMBLED = 1 << 5
 BIT_LOCKED = 1 << 6
 BIT_CRASHED = 1 << 7
 BIT_HL_FINISHED = 1 << 9
-#: Supervisor versions: the supervisor port exists from CRTP protocol version 12 on.
-SUPERVISOR_PROTOCOL = 12
+BIT_NAMES = (
+    "can be armed",
+    "armed",
+    "auto-armed",
+    "can fly",
+    "flying",
+    "tumbled",
+    "locked",
+    "crashed",
+    "high-level commander active",
+    "trajectory finished",
+    "high-level commander disabled",
+)
 #: How long the last streamed setpoint stays valid after notify-setpoint-stop, ms.
 NOTIFY_STOP_VALID_MS = 500
 #: A landed vehicle is below this height, m.
@@ -113,6 +124,12 @@ def velocity_world_setpoint(
     sinc = 1.0 - half * half / 6.0 if abs(half) < 1e-4 else math.sin(half) / half
     speed = v_m_s * sinc
     return speed * math.cos(theta_rad + half), speed * math.sin(theta_rad + half)
+
+
+def describe_supervisor(info: int) -> str:
+    """The supervisor bitfield in words, for messages: ``0x001a (armed, can fly, flying)``."""
+    words = [name for bit, name in enumerate(BIT_NAMES) if info >> bit & 1]
+    return f"0x{info:04x} ({', '.join(words) or 'nothing set'})"
 
 
 _drivers_ready = False
@@ -222,8 +239,10 @@ class CrazyfliePlant(Plant):
         dt_s: float,
         clock: Clock | None = None,
         state_source: StateSource | None = None,
+        battery_min_v: float = 0.0,
     ) -> None:
         super().__init__(n_agents, low, high)
+        self.battery_min_v = float(battery_min_v)
         if len(uris) != n_agents or len(names) != n_agents:
             raise ConfigError("--uri", f"{len(uris)} URI(s) for {n_agents} agent(s)")
         self.cfg = config
@@ -232,6 +251,7 @@ class CrazyfliePlant(Plant):
         self.links = [_Link(i, names[i], uris[i]) for i in range(n_agents)]
         self.source: StateSource = state_source or OnboardEstimate()
         self._airborne = False
+        self._may_spin = False  # armed (or arming): an emergency stop has something to stop
         self._streaming = False
         self._keepalive_stop = threading.Event()
         self._keepalive: threading.Thread | None = None
@@ -280,6 +300,7 @@ class CrazyfliePlant(Plant):
             mission.dt_s,
             clock,
             state_source,
+            battery_min_v=mission.watchdog.battery_warn_v,
         )
 
     # -- small helpers ------------------------------------------------------------------------
@@ -349,10 +370,11 @@ class CrazyfliePlant(Plant):
             raise
 
     def _on_failed(self, link: _Link, message: str) -> None:
-        # cflib's message spans lines (a summary, the exception, a traceback): keep the first
-        # two, on one line.
+        # cflib's message spans lines (a summary, maybe "Exception:...", a traceback): keep the
+        # summary and the exception, on one line.
         lines = [ln.strip() for ln in str(message or "unknown").splitlines() if ln.strip()]
-        link.fail_message = " ".join(lines[:2])
+        keep = lines[:1] + [ln for ln in lines[1:2] if ln.startswith("Exception")]
+        link.fail_message = " ".join(keep) or "unknown"
         link.failed.set()
 
     def _on_lost(self, link: _Link, message: str) -> None:
@@ -492,9 +514,17 @@ class CrazyfliePlant(Plant):
             _, info = self._telemetry(link)
             if info & (BIT_LOCKED | BIT_CRASHED | BIT_TUMBLED):
                 raise PlantError(
-                    f"{link.label()} is locked or crashed (supervisor 0x{info:04x}); reboot it "
-                    "and check it stands level"
+                    f"{link.label()} is locked or crashed (supervisor {describe_supervisor(info)}); "
+                    "reboot it and check it stands level"
                 )
+            with link.lock:
+                vbat = link.vbat
+            if vbat < self.battery_min_v:
+                raise PlantError(
+                    f"{link.label()} battery {vbat:.2f} V is below {self.battery_min_v:.2f} V "
+                    "(watchdog.battery_warn_v) before take-off; charge or swap it"
+                )
+        self._may_spin = True
         if not self.cfg.arm:
             return
         self._until(
@@ -504,8 +534,7 @@ class CrazyfliePlant(Plant):
             lambda lk: bool(self._telemetry(lk)[1] & BIT_ARMED),
             0.3,
             2.0,
-            "refused to arm (supervisor 0x{info:04x}); check it stands level, is not locked "
-            "and its battery is charged",
+            "refused to arm (supervisor {state}); check it stands level and is not locked",
         )
         if self.cfg.estop_watchdog:
             self._keepalive_stop.clear()
@@ -547,11 +576,19 @@ class CrazyfliePlant(Plant):
                 raise PlantError(
                     f"link to {lost[0].label()} lost during {what} ({lost[0].lost_message or 'no telemetry'})"
                 )
+            locked = [lk for lk in waiting if self._telemetry(lk)[1] & (BIT_LOCKED | BIT_CRASHED)]
+            if locked and what != "landing":  # a locked vehicle is down: landing is done
+                info = self._telemetry(locked[0])[1]
+                raise PlantError(
+                    f"{locked[0].label()} locked during {what} (supervisor "
+                    f"{describe_supervisor(info)}); reboot it"
+                )
             if now - start >= timeout_s:
                 lk = waiting[0]
                 pose, info = self._telemetry(lk)
+                state = describe_supervisor(info)
                 raise PlantError(
-                    f"{lk.label()} " + failure.format(info=info, z=pose[2], x=pose[0], y=pose[1])
+                    f"{lk.label()} " + failure.format(state=state, z=pose[2], x=pose[0], y=pose[1])
                 )
             for lk in waiting:
                 if now - sent[lk.index] >= resend_s and count[lk.index] < tries:
@@ -571,7 +608,7 @@ class CrazyfliePlant(Plant):
             lambda lk: self._telemetry(lk)[0][2] >= 0.9 * h,
             duration + 0.5,
             2.0 * duration + 2.0,
-            "did not reach the flight height (z {z:.2f} m, supervisor 0x{info:04x})",
+            "did not reach the flight height (z {z:.2f} m, supervisor {state})",
         )
         self._wait(lambda: False, max(0.0, 0.1 * duration))  # let the trajectories settle
 
@@ -613,7 +650,7 @@ class CrazyfliePlant(Plant):
                 lambda lk: self._at(lk, starts[lk.index]),
                 duration + 1.0,
                 2.0 * duration + 3.0,
-                "did not reach its start (at x {x:.2f}, y {y:.2f} m; supervisor 0x{info:04x})",
+                "did not reach its start (at x {x:.2f}, y {y:.2f} m; supervisor {state})",
             )
         return self._do_observe()
 
@@ -673,7 +710,7 @@ class CrazyfliePlant(Plant):
                 lambda lk: self._landed(lk),
                 duration + 1.0,
                 2.0 * duration + 3.0,
-                "did not land (z {z:.2f} m, supervisor 0x{info:04x})",
+                "did not land (z {z:.2f} m, supervisor {state})",
             )
             self._airborne = False
         except KeyboardInterrupt:
@@ -699,8 +736,9 @@ class CrazyfliePlant(Plant):
             lambda lk: not self._telemetry(lk)[1] & BIT_ARMED,
             0.3,
             2.0,
-            "did not disarm (supervisor 0x{info:04x})",
+            "did not disarm (supervisor {state})",
         )
+        self._may_spin = False
 
     def _stop_motors(self) -> None:
         for _ in range(3):  # no resend on udp://, and the radio may drop one: say it thrice
@@ -711,7 +749,11 @@ class CrazyfliePlant(Plant):
         self._airborne = False
 
     def _do_emergency_stop(self, reason: str) -> None:
-        self._stop_motors()
+        # Never armed: the motors cannot run, and an emergency stop would lock a vehicle standing
+        # on the floor until it is rebooted.
+        if self._may_spin:
+            self._stop_motors()
+        self._streaming = False
 
     def _do_close(self) -> None:
         self._close_links()

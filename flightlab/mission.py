@@ -415,8 +415,9 @@ class CrazyflieConfig:
     connect_timeout_s: float = spec(10.0, lo=0.1, hi=120.0)
     #: No telemetry for this long (s) and the link counts as lost.
     link_timeout_s: float = spec(0.5, lo=0.02, hi=10.0)
-    #: Directory of cflib's TOC cache (relative to the working directory; null: no cache).
-    cache_dir: str | None = "runs/.cf-toc-cache"
+    #: Directory of cflib's TOC cache (``~`` expands; relative paths from the working directory;
+    #: null: no cache).
+    cache_dir: str | None = "~/.cache/flightlab/cflib-toc"
     #: Arm through the supervisor before take-off (firmware with CRTP protocol 12 or later;
     #: older firmware gets cflib's legacy arming request).
     arm: bool = True

@@ -23,6 +23,7 @@ from drivers.vcf import SupervisorState, VcfFaults, VcfServer, vehicles_for
 from flightlab import dynamics, errors
 from flightlab.cli import main
 from flightlab.mission import load_mission
+from flightlab.plant import Phase, flight
 from flightlab.records import load_records
 from tests.conftest import ROOT, make_mission, mission_data
 from tests.plant_contract import PlantContract
@@ -253,6 +254,25 @@ def test_legacy_firmware_arms_and_stops_through_cflibs_fallbacks(tmp_path):
         server.stop()
 
 
+@pytest.mark.slow  # an optional knob, off by default; its firmware side is in test_vcf.py
+def test_emergency_stop_keepalive_runs_from_arming_and_the_firmware_stops_after_it(tmp_path):
+    crazyflie = {**FAST, "cache_dir": str(tmp_path / "toc"), "estop_watchdog": True}
+    mission = make_mission(crazyflie=crazyflie)
+    server = start_vcf(mission)
+    try:
+        plant = create_plant("crazyflie", mission, uris=server.uris)
+        plant.connect()
+        plant.arm()
+        time.sleep(1.3)  # longer than the firmware's 1 s: the keepalives keep it armed
+        assert all(server.snapshot(k)["state"] is SupervisorState.READY for k in range(2))
+        plant.disarm()
+        plant.close()
+        time.sleep(1.2)  # no more keepalives: the firmware's watchdog locks it (documented)
+        assert all(server.snapshot(k)["state"] is SupervisorState.LOCKED for k in range(2))
+    finally:
+        server.stop()
+
+
 def test_vcf_command_serves_on_free_ports_and_stops_on_sigterm(tmp_path):
     proc = subprocess.Popen(
         [sys.executable, "-m", "flightlab.cli", "vcf", "--count", "2", "--port", "0"],
@@ -350,6 +370,31 @@ def test_a_low_battery_lands_gracefully(tmp_path):
     for snap in snaps:
         assert snap["state"] is not SupervisorState.LOCKED and snap["pose"][2] < 0.05
         assert not snap["armed"]
+
+
+@pytest.mark.parametrize(
+    ("faults", "match"),
+    [
+        (VcfFaults(battery_start_v=3.75), r"battery 3\.75 V is below 3\.80 V .* charge or swap"),
+        (VcfFaults(lock_at_s=0.0), r"locked during take-off \(supervisor 0x.*locked.*reboot it"),
+    ],
+    ids=["flat battery", "locks on take-off"],
+)
+def test_preflight_and_take_off_failures_abort_with_the_reason(tmp_path, faults, match):
+    mission = make_mission(crazyflie={**FAST, "cache_dir": str(tmp_path / "toc")})
+    server = start_vcf(mission, faults, fault_agent=1)
+    try:
+        plant = create_plant("crazyflie", mission, uris=server.uris)
+        with pytest.raises(errors.PlantError, match=match):
+            with flight(plant):
+                pass
+        assert plant.phase is Phase.CLOSED
+        snaps = [server.snapshot(k) for k in range(2)]
+        assert not any(s["motors_running"] for s in snaps)
+        if "battery" in match:  # refused before arming: nothing stopped, nothing locked
+            assert all(s["state"] is SupervisorState.PREFLIGHT for s in snaps)
+    finally:
+        server.stop()
 
 
 def test_ten_percent_packet_loss_still_flies_the_mission(tmp_path):
