@@ -98,6 +98,10 @@ BIT_NAMES = (
 )
 #: How long the last streamed setpoint stays valid after notify-setpoint-stop, ms.
 NOTIFY_STOP_VALID_MS = 500
+#: The estimate has settled when every position variance moved less than this (m^2) over the
+#: last ESTIMATE_WINDOW samples (10 ms apart), within ``crazyflie.estimate_timeout_s``.
+ESTIMATE_SPREAD = 1e-3
+ESTIMATE_WINDOW = 10
 #: A landed vehicle is below this height, m.
 LANDED_Z_M = 0.05
 #: Log variables of the telemetry block and the types they are fetched as.
@@ -255,7 +259,6 @@ class CrazyfliePlant(Plant):
         self._streaming = False
         self._keepalive_stop = threading.Event()
         self._keepalive: threading.Thread | None = None
-        self._protocol = [0] * n_agents
 
     @classmethod
     def from_mission(
@@ -360,9 +363,8 @@ class CrazyfliePlant(Plant):
             problems = [p for p in problems if p]
             if problems:
                 raise PlantError("; ".join(problems))
-            for link in self.links:
-                self._protocol[link.index] = link.cf.platform.get_protocol_version()
             self._set_params()
+            self._wait_for_estimators()
             self._start_telemetry()
             self.source.start(self)
         except BaseException:
@@ -452,6 +454,50 @@ class CrazyfliePlant(Plant):
                     raise PlantError(
                         f"{link.label()} did not confirm parameter {name} = {value} within 2 s"
                     )
+
+    def _wait_for_estimators(self) -> None:
+        """After the estimator reset, wait until the position variances stop moving.
+
+        As cflib's examples do: every ``kalman.varPX/Y/Z`` within ``ESTIMATE_SPREAD`` over the last
+        ``ESTIMATE_WINDOW`` samples. Vehicles whose firmware does not log them are not waited for.
+        """
+        names = ("kalman.varPX", "kalman.varPY", "kalman.varPZ")
+        links = [
+            lk
+            for lk in self.links
+            if all(lk.cf.log.toc.get_element_by_complete_name(n) is not None for n in names)
+        ]
+        history: dict[int, collections.deque] = {
+            lk.index: collections.deque(maxlen=ESTIMATE_WINDOW) for lk in links
+        }
+        configs = []
+        for lk in links:
+            conf = LogConfig(name="flightlab-estimate", period_in_ms=10)
+            for n in names:
+                conf.add_variable(n, "float")
+            conf.data_received_cb.add_callback(
+                lambda _ts, data, _conf, h=history[lk.index]: h.append([data[n] for n in names])
+            )
+            lk.cf.log.add_config(conf)
+            conf.start()
+            configs.append((lk, conf))
+
+        def settled(lk: _Link) -> bool:
+            h = np.array(history[lk.index])
+            return len(h) == ESTIMATE_WINDOW and bool(np.all(np.ptp(h, axis=0) < ESTIMATE_SPREAD))
+
+        try:
+            timeout = self.cfg.estimate_timeout_s
+            if not self._wait(lambda: all(settled(lk) for lk in links), timeout):
+                bad = [lk.label() for lk in links if not settled(lk)]
+                raise PlantError(
+                    f"the position estimate of {', '.join(bad)} did not settle within "
+                    f"{timeout:g} s of the estimator reset; check the positioning "
+                    "system (deck, base stations, motion capture) and that it stands still"
+                )
+        finally:
+            for _lk, conf in configs:
+                conf.delete()
 
     def _start_telemetry(self) -> None:
         period = self.cfg.log_period_ms
@@ -610,7 +656,7 @@ class CrazyfliePlant(Plant):
             2.0 * duration + 2.0,
             "did not reach the flight height (z {z:.2f} m, supervisor {state})",
         )
-        self._wait(lambda: False, max(0.0, 0.1 * duration))  # let the trajectories settle
+        self._clock.sleep_until(self._now() + 0.1 * duration)  # the last tenth of the climb
 
     def _notify_stop(self) -> None:
         if self._streaming:

@@ -15,7 +15,8 @@ link 15 (0, 1, 3)      echo (cflib's 100 ms pings), source (the "Bitcraze Crazyf
                        makes cflib ask for the protocol version), null packets (scan probes)
 platform 13 (0, 1)     protocol version (12 by default: supervisor port, v2 TOCs), legacy arming
 log 5 (0, 1, 2)        TOC v2 (info, items), reset, block create/append (v2), start/stop/delete;
-                       blocks stream on channel 2 at their requested periods (10 ms units)
+                       blocks stream on channel 2 at their requested periods (10 ms units);
+                       the Kalman variances converge within ~0.1 s of an estimator reset
 param 2 (0, 1, 2)      TOC v2, reads, writes (echoed back, as the firmware does)
 mem 4 (0)              zero memories
 commander 3            legacy roll/pitch/yawrate/thrust: thrust 0 stops the motors (cflib's
@@ -48,7 +49,7 @@ their timestamps. High-level trajectories are smooth straight-line moves tracked
 Fault knobs (:class:`VcfFaults`, times in seconds after the vehicle first took off): packet loss on
 the high-rate streams, one-way latency, dying (power off: silence, motors off, socket closed),
 stopping answering (the downlink goes silent, the vehicle still obeys), a lock (as after a crash),
-a silent peer (never answers), and the battery.
+a silent peer (never answers), no positioning system, and the battery.
 
 Use in a test (ports are always picked by the OS)::
 
@@ -100,6 +101,8 @@ ESTOP_WATCHDOG_S = 1.0
 SUPERVISOR_PERIOD_S = 0.01
 #: Time constant of the height tracking of hover setpoints, s.
 HEIGHT_TAU_S = 0.15
+#: Time constant of the estimator's convergence after a reset (the variance decays), s.
+ESTIMATOR_TAU_S = 0.02
 #: Gravity, m/s^2 (a vehicle whose motors stop in the air falls).
 GRAVITY = 9.81
 #: The banner of the link service's source channel (cflib asks for the protocol version on it).
@@ -168,6 +171,8 @@ class VcfFaults:
     lock_at_s: float | None = None
     #: Never answer anything (a bound but silent peer).
     mute: bool = False
+    #: No positioning system: the estimator's position variance grows without bound.
+    no_positioning: bool = False
     #: Battery voltage at power-on, V, and its drain while the motors run, V/s.
     battery_start_v: float = 4.15
     battery_drain_v_per_s: float = 0.001
@@ -291,6 +296,7 @@ class VirtualCrazyflie:
         self._next_supervisor_s = now
         self._blocks: dict[int, _LogBlock] = {}
         self._ext_pose = [math.nan] * 7
+        self._estimator_reset_s = now
         self._console: list[bytes] = []
         self.packets_in = 0
         self.packets_out = 0
@@ -308,6 +314,9 @@ class VirtualCrazyflie:
             ("stateEstimate", "roll", 7, lambda: 0.0),
             ("stateEstimate", "pitch", 7, lambda: 0.0),
             ("pm", "vbat", 7, lambda: s.battery_v),
+            ("kalman", "varPX", 7, lambda: s.position_variance),
+            ("kalman", "varPY", 7, lambda: s.position_variance),
+            ("kalman", "varPZ", 7, lambda: s.position_variance),
             ("pm", "state", 4, lambda: 3.0 if s.battery_v < 3.2 else 0.0),
             ("supervisor", "info", 2, lambda: float(s.info_bitfield)),
             ("sys", "canfly", 1, lambda: float(s._state in _MOTORS_ALLOWED)),
@@ -358,6 +367,14 @@ class VirtualCrazyflie:
         """Battery voltage now, V."""
         f = self.faults
         return f.battery_start_v - f.battery_drain_v_per_s * self._motor_s
+
+    @property
+    def position_variance(self) -> float:
+        """The estimator's position variance, m^2: large after a reset, settling in ~0.1 s."""
+        since = self._t_ref - self._estimator_reset_s
+        if self.faults.no_positioning:
+            return 1e-4 + 0.1 * since
+        return 1e-4 + math.exp(-since / ESTIMATOR_TAU_S)
 
     @property
     def motors_running(self) -> bool:
@@ -789,6 +806,8 @@ class VirtualCrazyflie:
                 return []
             p = self._params[ident]
             p[4] = struct.unpack(p[3], data[2 : 2 + struct.calcsize(p[3])])[0]
+            if (p[0], p[1]) == ("kalman", "resetEstimation") and p[4]:
+                self._estimator_reset_s = now
             return [self._pk(PORT_PARAM, 2, struct.pack("<H", ident) + _pack(p[3], p[4]))]
         return []
 

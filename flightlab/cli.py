@@ -216,6 +216,7 @@ def cmd_vcf(args: argparse.Namespace) -> int:
             silent_at_s=args.silent_at,
             lock_at_s=args.lock_at,
             mute=args.mute,
+            no_positioning=args.no_positioning,
             battery_start_v=args.battery_start,
             battery_drain_v_per_s=args.battery_drain,
             seed=args.seed,
@@ -512,6 +513,9 @@ def build_parser() -> argparse.ArgumentParser:
     vcf_p.add_argument("--silent-at", type=_nonneg_float, help="stop answering S s after take-off")
     vcf_p.add_argument("--lock-at", type=_nonneg_float, help="lock (crash) S s after take-off")
     vcf_p.add_argument("--mute", action="store_true", help="never answer (a silent peer)")
+    vcf_p.add_argument(
+        "--no-positioning", action="store_true", help="the position estimate never settles"
+    )
     vcf_p.add_argument(
         "--battery-start", type=_nonneg_float, default=4.15, help="battery at power-on, V (4.15)"
     )

@@ -413,6 +413,8 @@ class CrazyflieConfig:
     log_period_ms: int = spec(10, lo=10, hi=2550)
     #: Connecting every vehicle (link, TOCs, parameter values) must finish within this, s.
     connect_timeout_s: float = spec(10.0, lo=0.1, hi=120.0)
+    #: After the estimator reset, the position estimate must settle within this, s.
+    estimate_timeout_s: float = spec(10.0, lo=0.1, hi=120.0)
     #: No telemetry for this long (s) and the link counts as lost.
     link_timeout_s: float = spec(0.5, lo=0.02, hi=10.0)
     #: Directory of cflib's TOC cache (``~`` expands; relative paths from the working directory;

@@ -377,11 +377,13 @@ def test_a_low_battery_lands_gracefully(tmp_path):
     [
         (VcfFaults(battery_start_v=3.75), r"battery 3\.75 V is below 3\.80 V .* charge or swap"),
         (VcfFaults(lock_at_s=0.0), r"locked during take-off \(supervisor 0x.*locked.*reboot it"),
+        (VcfFaults(no_positioning=True), r"estimate of cf2 .* did not settle within 0\.5 s"),
     ],
-    ids=["flat battery", "locks on take-off"],
+    ids=["flat battery", "locks on take-off", "no positioning"],
 )
 def test_preflight_and_take_off_failures_abort_with_the_reason(tmp_path, faults, match):
-    mission = make_mission(crazyflie={**FAST, "cache_dir": str(tmp_path / "toc")})
+    cf = {**FAST, "cache_dir": str(tmp_path / "toc"), "estimate_timeout_s": 0.5}
+    mission = make_mission(crazyflie=cf)
     server = start_vcf(mission, faults, fault_agent=1)
     try:
         plant = create_plant("crazyflie", mission, uris=server.uris)
@@ -391,7 +393,7 @@ def test_preflight_and_take_off_failures_abort_with_the_reason(tmp_path, faults,
         assert plant.phase is Phase.CLOSED
         snaps = [server.snapshot(k) for k in range(2)]
         assert not any(s["motors_running"] for s in snaps)
-        if "battery" in match:  # refused before arming: nothing stopped, nothing locked
+        if "locked" not in match:  # refused before arming: nothing stopped, nothing locked
             assert all(s["state"] is SupervisorState.PREFLIGHT for s in snaps)
     finally:
         server.stop()
