@@ -266,14 +266,12 @@ class VirtualCrazyflie:
         self._params = self._build_params()
         self._log_crc = self._toc_crc(b"log", [(t, g, n) for (g, n, t) in self._log_vars])
         self._param_crc = self._toc_crc(b"param", [(p[2], p[0], p[1]) for p in self._params])
-        self._booted = False
         self.reboot(0.0)
 
     # -- power ------------------------------------------------------------------------------
     def reboot(self, now: float) -> None:
         """Power-cycle: back on the floor at the start pose, unlocked, battery as configured."""
         self.boot_s = now
-        self._booted = True
         x, y, yaw = self._start
         self._pose = [x, y, float(dynamics.wrap_angle(yaw))]
         self._z = 0.0
@@ -524,7 +522,7 @@ class VirtualCrazyflie:
         if self._dead:
             return
         # The high-level commander feeds fresh setpoints while it is not disabled.
-        if self._hl_mode != "disabled" and self._sp.priority <= _PRIO_HL and self._hl_ever():
+        if self._hl_mode != "disabled" and self._sp.priority <= _PRIO_HL and self._hl is not None:
             self._sp = _Setpoint("hl", (), now, _PRIO_HL)
         age = now - self._sp.stamp_s
         warn = age > WDT_LEVEL_OUT_S
@@ -571,9 +569,6 @@ class VirtualCrazyflie:
                 self._first_flight_s = now
             if new is S.LOCKED:
                 self._console_line("SUP: Locked, reboot required")
-
-    def _hl_ever(self) -> bool:
-        return self._hl is not None
 
     def _param(self, group: str, name: str) -> list:
         for p in self._params:

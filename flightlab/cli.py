@@ -206,7 +206,7 @@ def cmd_vcf(args: argparse.Namespace) -> int:
         names = [a.name for a in mission.agents]
     else:
         count = args.count or 1
-    if args.fault_agent is not None and args.fault_agent >= count:
+    if args.fault_agent is not None and not 0 <= args.fault_agent < count:
         raise ConfigError("--fault-agent", f"must name one of the {count} vehicles (0-based)")
     try:
         faults = vcf.VcfFaults(
