@@ -331,3 +331,28 @@ def test_only_high_rate_streams_are_subject_to_loss():
     assert not any(VirtualCrazyflie.is_stream(p[0], outgoing=False) for p in spared_in)
     assert VirtualCrazyflie.is_stream(pk(PORT_LOG, 2)[0], outgoing=True)
     assert not VirtualCrazyflie.is_stream(pk(PORT_LOG, 0)[0], outgoing=True)
+
+
+def test_external_position_and_pose_are_kept_and_logged():
+    d = Drive()
+    d.send(pk(PORT_LOG, 0, bytes([3])))
+    n = struct.unpack("<H", d.out[-1][2:4])[0]
+    names = []
+    for i in range(n):
+        d.send(pk(PORT_LOG, 0, struct.pack("<BH", 2, i)))
+        group, name = d.out[-1][5:-1].split(b"\0")
+        names.append(f"{group.decode()}.{name.decode()}")
+    wanted = ["locSrv.x", "locSrv.y", "locSrv.z", "locSrv.qw"]
+    items = b"".join(struct.pack("<BH", 7, names.index(w)) for w in wanted)
+    d.send(pk(PORT_LOG, 1, bytes([6, 1]) + items))
+    d.send(pk(PORT_LOG, 1, bytes([3, 1, 1])))
+    d.send(pk(PORT_LOCALIZATION, 0, struct.pack("<fff", 0.5, -0.25, 0.75)))  # position
+    d.out.clear()
+    d.to(0.02)
+    logged = struct.unpack("<ffff", d.out[-1][5:21])
+    assert logged[:3] == (0.5, -0.25, 0.75) and math.isnan(logged[3])
+    pose = struct.pack("<Bfffffff", 8, 1.0, 2.0, 0.5, 0.0, 0.0, 0.0, 1.0)  # pose, quaternion
+    d.send(pk(PORT_LOCALIZATION, 1, pose))
+    d.out.clear()
+    d.to(0.04)
+    assert struct.unpack("<ffff", d.out[-1][5:21]) == (1.0, 2.0, 0.5, 1.0)
