@@ -824,11 +824,12 @@ def _close(cf: Crazyflie) -> None:
     """Close one link, quickly.
 
     cflib 0.1.34's ``close_link`` stops the link driver first and then waits up to 1 s for its
-    packet thread, which wakes only when a packet arrives; stopping that thread first, while the
-    telemetry still flows, lets it end within one log period.
+    packet thread, which wakes only when a packet arrives (or, after a link error, when its stop
+    event is set); stopping that thread first, while the telemetry still flows, lets it end
+    within one log period.
     """
     incoming = getattr(cf, "incoming", None)
-    if incoming is not None and incoming.is_alive() and cf.link is not None:
+    if incoming is not None and incoming.is_alive():
         incoming.stop()
         incoming.join(timeout=0.2)
     cf.close_link()

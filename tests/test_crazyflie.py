@@ -427,14 +427,12 @@ def _free_udp_port():
 def test_connecting_where_nothing_listens_fails_fast_with_a_clear_error(tmp_path, capsys):
     path = write_mission(tmp_path, crazyflie={"connect_timeout_s": 2.0})
     uris = [f"udp://127.0.0.1:{_free_udp_port()}", f"udp://127.0.0.1:{_free_udp_port()}"]
-    t0 = time.monotonic()
     code, run_dir = fly(path, tmp_path, uris)
-    wall = time.monotonic() - t0
     assert code == errors.EXIT_ABORTED
-    reason = summary(run_dir)["reason"]
+    reason, wall = summary(run_dir)["reason"], summary(run_dir)["wall_s"]
     assert "\n" not in reason and uris[0] in reason and "connection refused" in reason
     assert f"reason: {reason}" in capsys.readouterr().out
-    assert wall < 2.0 + 3.0
+    assert wall < 2.0  # refused at once, well before the connect timeout
     print(f"nothing listens: {wall:.2f} s: {reason}")
 
 
@@ -442,16 +440,15 @@ def test_a_peer_that_never_replies_times_out_with_a_clear_error(tmp_path, capsys
     path = write_mission(tmp_path, crazyflie={"connect_timeout_s": 1.0})
     server = start_vcf(load_mission(path), VcfFaults(mute=True), fault_agent=1)
     try:
-        t0 = time.monotonic()
         code, run_dir = fly(path, tmp_path, server.uris)
-        wall = time.monotonic() - t0
     finally:
         server.stop()
     assert code == errors.EXIT_ABORTED
-    reason = summary(run_dir)["reason"]
+    reason, wall = summary(run_dir)["reason"], summary(run_dir)["wall_s"]
     assert "\n" not in reason and server.uris[1] in reason and "no reply within 1 s" in reason
     assert server.uris[0] not in reason  # the one that answered is not blamed
-    assert 1.0 <= wall < 1.0 + 3.0
+    # the timeout, then closing the links: cflib's teardown of a silent one takes up to ~2 s
+    assert 1.0 <= wall < 1.0 + 4.0
     print(f"silent peer: {wall:.2f} s: {reason}")
 
 
