@@ -273,6 +273,30 @@ def test_emergency_stop_keepalive_runs_from_arming_and_the_firmware_stops_after_
         server.stop()
 
 
+def test_link_latency_shows_in_the_state_age(tmp_path):
+    mission = make_mission(crazyflie={**FAST, "cache_dir": str(tmp_path / "toc")})
+    ages = {}
+    for latency_s in (0.0, 0.04):
+        server = start_vcf(mission, VcfFaults(latency_s=latency_s))
+        try:
+            plant = create_plant("crazyflie", mission, uris=server.uris)
+            plant.connect()
+            time.sleep(0.5)  # a few of cflib's pings for the round-trip time
+            samples = []
+            for _ in range(50):
+                samples.append(plant.observe().age_s)
+                time.sleep(0.01)
+            plant.close()
+        finally:
+            server.stop()
+        ages[latency_s] = float(np.median(samples))
+    print(
+        f"median state age: {ages[0.0] * 1e3:.1f} ms, with 40 ms latency {ages[0.04] * 1e3:.1f} ms"
+    )
+    # one way of latency (the telemetry's trip), mapped conservatively from the ping round trip
+    assert ages[0.04] - ages[0.0] > 0.035
+
+
 def test_vcf_command_serves_on_free_ports_and_stops_on_sigterm(tmp_path):
     proc = subprocess.Popen(
         [sys.executable, "-m", "flightlab.cli", "vcf", "--count", "2", "--port", "0"],
