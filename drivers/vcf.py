@@ -995,6 +995,9 @@ class VcfServer:
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self.ports: list[int] = []
+        #: Stream packets the loss knob weighed and those it dropped, per vehicle (both ways).
+        self.streamed = [0] * len(self.vehicles)
+        self.dropped = [0] * len(self.vehicles)
 
     @property
     def uris(self) -> list[str]:
@@ -1060,6 +1063,8 @@ class VcfServer:
                 "params": v.param_values,
                 "packets_in": v.packets_in,
                 "packets_out": v.packets_out,
+                "streamed": self.streamed[index],
+                "dropped": self.dropped[index],
             }
 
     def _close_sockets(self) -> None:
@@ -1086,8 +1091,11 @@ class VcfServer:
         v = self.vehicles[index]
         rng = self._rngs[index]
         for pk in packets:
-            if v.faults.loss > 0.0 and v.is_stream(pk[0], True) and rng.random() < v.faults.loss:
-                continue
+            if v.faults.loss > 0.0 and v.is_stream(pk[0], True):
+                self.streamed[index] += 1
+                if rng.random() < v.faults.loss:
+                    self.dropped[index] += 1
+                    continue
             if v.faults.latency_s > 0.0:
                 self._push(now + v.faults.latency_s, "out", index, pk)
             else:
@@ -1144,7 +1152,9 @@ class VcfServer:
                 return  # for example ICMP from a client that closed its socket
             self._peers[index] = peer
             if v.faults.loss > 0.0 and data and v.is_stream(data[0], False):
+                self.streamed[index] += 1
                 if rng.random() < v.faults.loss:
+                    self.dropped[index] += 1
                     continue
             if v.faults.latency_s > 0.0:
                 self._push(now + v.faults.latency_s, "in", index, data)
