@@ -113,12 +113,14 @@ def main() -> None:
         import dataclasses
 
         cfg = dataclasses.replace(m.td3, hidden=hidden)
-        base = sb3(n_obs, n_act, cfg)
-        mine = ours(n_obs, n_act, cfg)
+        # Alternated three times; the medians are reported (the machine may not be idle).
+        runs = [(sb3(n_obs, n_act, cfg), ours(n_obs, n_act, cfg)) for _ in range(3)]
+        base = float(np.median([r[0] for r in runs]))
+        mine = float(np.median([r[1] for r in runs]))
         print(
             f"[td3] hidden {hidden}, batch {cfg.batch_size}, obs {n_obs}, act {n_act}: "
             f"stable-baselines3 {base:,.0f} updates/s (1.00x), flightlab {mine:,.0f} updates/s "
-            f"({mine / base:.2f}x)"
+            f"({mine / base:.2f}x); median of 3 alternated runs"
         )
     for arm in ("rl", "cbf+shield"):
         print(

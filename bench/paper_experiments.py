@@ -107,8 +107,8 @@ def plots(out: Path, runs: list[dict]) -> list[Path]:
 
 def table(runs: list[dict]) -> str:
     lines = [
-        "| experiment | arm | collision | connectivity | obstacle | boundary | final success (last / best actor) | episodes to 90 % | wall time |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| experiment | arm | collision | connectivity | obstacle | boundary | episodes with a violation | final success (last / best actor) | episodes to 90 % | wall time |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name in EXPERIMENTS:
         for arm in ARMS:
@@ -130,9 +130,12 @@ def table(runs: list[dict]) -> str:
                 else f"never (0/{len(mine)})"
             )
             wall = np.mean([r["wall_s"] for r in mine])
+            bad = np.mean([r["training_violation_episodes"] for r in mine])
+            n_eps = np.mean([r["episodes"] for r in mine])
             lines.append(
                 f"| {name} | {arm} | {v['collision']:.0f} | {v['connectivity']:.0f} | "
-                f"{v['obstacle']:.0f} | {v['boundary']:.0f} | {succ:.0%} / {best:.0%} | {to90} | {wall:.0f} s |"
+                f"{v['obstacle']:.0f} | {v['boundary']:.0f} | {bad:.0f} of {n_eps:.0f} | "
+                f"{succ:.0%} / {best:.0%} | {to90} | {wall:.0f} s |"
             )
     return "\n".join(lines)
 
