@@ -44,6 +44,7 @@ from flightlab.td3 import TD3, ReplayBuffer, from_action, to_action
 from flightlab.telemetry import NullTrainingTelemetry, TrainingTelemetry
 from safety.chain import build_chain, select_chain
 from safety.constraints import CONSTRAINT_TYPES, SafeZone
+from safety.learned import torch_save_atomic
 
 ARMS = ("rl", "cbf", "cbf+shield")
 CHECKPOINT_VERSION = 1
@@ -101,12 +102,6 @@ def load_training_checkpoint(path: Path) -> dict:
         raise DataError(
             f"{p}: not a flightlab training checkpoint ({type(err).__name__}: {first})"
         ) from None
-
-
-def _save_atomic(obj: Any, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
 
 
 @dataclass
@@ -196,7 +191,7 @@ class Trainer:
     def save(self) -> None:
         """Write ``checkpoint.pt`` atomically (actor, critics, targets, optimisers, replay, counters,
         random state; the CBF lives beside it in ``cbf.pt``, also written atomically)."""
-        _save_atomic(
+        torch_save_atomic(
             {
                 "format_version": CHECKPOINT_VERSION,
                 "mission": self.base.to_data(),

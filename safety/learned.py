@@ -38,10 +38,13 @@ Example::
 from __future__ import annotations
 
 import math
+import os
 import pickle
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -676,9 +679,6 @@ def save_checkpoint(
     train_states: np.ndarray,
 ) -> None:
     """Write the fitted CBF, the data it was fitted on and its report, atomically."""
-    import os
-    from pathlib import Path
-
     from flightlab.config import to_data
 
     c = mission.constraints
@@ -703,11 +703,16 @@ def save_checkpoint(
         "heldout_states": torch.as_tensor(heldout_states),
         "train_states": torch.as_tensor(train_states),
     }
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(f".{p.name}.tmp")
-    torch.save(payload, tmp)
-    os.replace(tmp, p)
+    torch_save_atomic(payload, Path(path))
+
+
+def torch_save_atomic(obj: Any, path: Path) -> None:
+    """``torch.save`` to a temporary file beside ``path``, then rename: a reader never sees a
+    half-written file (a kill leaves the old one)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
 
 
 @dataclass
