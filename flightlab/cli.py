@@ -660,7 +660,7 @@ def build_parser() -> argparse.ArgumentParser:
     rep.add_argument("--png", help="write h over the relative position, one panel per checkpoint")
     cbf.set_defaults(func=cmd_cbf)
 
-    from flightlab.train import ARMS
+    from safety.chain import ARMS
 
     train = sub.add_parser("train", help="train TD3 through the safety chain", epilog=EPILOG)
     train.add_argument("mission", nargs="?", help="mission YAML file")

@@ -42,11 +42,10 @@ from flightlab.observation import obs_dim, observe
 from flightlab.reward import all_at_goal, outside_workspace, reward
 from flightlab.td3 import TD3, ReplayBuffer, from_action, to_action
 from flightlab.telemetry import NullTrainingTelemetry, TrainingTelemetry
-from safety.chain import build_chain, select_chain
+from safety.chain import ARMS, build_chain, select_chain
 from safety.constraints import CONSTRAINT_TYPES, SafeZone
 from safety.learned import torch_save_atomic
 
-ARMS = ("rl", "cbf", "cbf+shield")
 CHECKPOINT_VERSION = 1
 
 

@@ -66,6 +66,9 @@ def build_chain(mission: Mission) -> SafetyChain:
 
 #: The chain variants the command line and the experiments select by name.
 CHAIN_VARIANTS = ("none", "cbf", "shield", "cbf+shield")
+#: The paper's three training arms (``flightlab train --arm``): no filter, the learned CBF, and
+#: the learned CBF with the predictive shield.
+ARMS = ("rl", "cbf", "cbf+shield")
 
 
 def select_chain(mission: Mission, variant: str) -> Mission:
