@@ -36,10 +36,11 @@ FAST = {
     "connect_timeout_s": 5.0,
 }
 #: Position tolerance between a crazyflie run and the sim run of the same mission and seed, m:
-#: 95 % of the steps within SIM_MATCH_P95_M, every step within SIM_MATCH_MAX_M. Both integrate the
-#: same exact arcs; they differ by the real-time loop's tick jitter and the telemetry's age (10 ms
-#: log period). Measured on this (shared, busy) machine: 1.2-1.3 cm at most in most runs, one run
-#: at 6.5 cm (a scheduling stall while the CBF was active).
+#: 95 % of a run's positions lie within SIM_MATCH_P95_M of the sim's path (same agent, same
+#: episode), every one within SIM_MATCH_MAX_M. Both integrate the same exact arcs; the real-time
+#: loop's tick jitter and the telemetry's age (10 ms log period) shift *when* a vehicle gets
+#: somewhere, which compared step by step showed as up to 5 cm on an idle machine (a time shift,
+#: not a different path); the timing itself is checked by the episode lengths (within 3 %).
 SIM_MATCH_P95_M = 0.03
 SIM_MATCH_MAX_M = 0.15
 
@@ -93,14 +94,25 @@ def summary(run_dir):
     return json.loads((run_dir / "summary.json").read_text())
 
 
+def distance_to_path(points, path):
+    """Distance of each point ``(n, 2)`` to the polyline ``path`` ``(m, 2)``, m."""
+    a, b = path[:-1], path[1:]
+    ab = b - a
+    t = np.einsum("nmk,mk->nm", points[:, None, :] - a[None], ab) / np.maximum(
+        np.einsum("mk,mk->m", ab, ab), 1e-12
+    )
+    closest = a[None] + np.clip(t, 0.0, 1.0)[..., None] * ab[None]
+    return np.linalg.norm(points[:, None, :] - closest, axis=-1).min(axis=1)
+
+
 def compare_with_sim(cf_dir, sim_dir):
-    """Position differences at equal steps (worst agent per step), and the episodes' steps."""
+    """Each step's largest distance (over agents) from the sim's path, and the episodes' steps."""
     a, b = load_records(cf_dir), load_records(sim_dir)
     diffs = []
     for ep in sorted(set(b.episode)):
         sa, sb = a.state[a.episode == ep], b.state[b.episode == ep]
-        n = min(len(sa), len(sb))
-        diffs.append(np.linalg.norm(sa[:n, :, :2] - sb[:n, :, :2], axis=-1).max(axis=1))
+        per_agent = [distance_to_path(sa[:, i, :2], sb[:, i, :2]) for i in range(sb.shape[1])]
+        diffs.append(np.max(per_agent, axis=0))
     d = np.concatenate(diffs)
     return d, [e["steps"] for e in a.episodes], [e["steps"] for e in b.episodes]
 
