@@ -44,7 +44,7 @@ from flightlab.td3 import TD3, ReplayBuffer, from_action, to_action
 from flightlab.telemetry import NullTrainingTelemetry, TrainingTelemetry
 from safety.chain import ARMS, build_chain, select_chain
 from safety.constraints import CONSTRAINT_TYPES, SafeZone
-from safety.learned import torch_save_atomic
+from safety.learned import UNREADABLE_CHECKPOINT, torch_save_atomic
 
 CHECKPOINT_VERSION = 1
 
@@ -68,9 +68,6 @@ def arm_mission(mission: Mission, arm: str, cbf_checkpoint: Path | None) -> Miss
 def load_training_checkpoint(path: Path) -> dict:
     """Read a training ``checkpoint.pt`` safely (``weights_only=True``: no code is unpickled);
     any unreadable or foreign file is a :class:`DataError`."""
-    import pickle
-    import zipfile
-
     p = Path(path)
     if not p.is_file():
         raise DataError(f"{p}: no training checkpoint here; make one with 'flightlab train'")
@@ -86,17 +83,7 @@ def load_training_checkpoint(path: Path) -> dict:
         return d
     except DataError:
         raise
-    except (
-        KeyError,
-        RuntimeError,
-        ValueError,
-        TypeError,
-        AttributeError,
-        EOFError,
-        OSError,
-        pickle.UnpicklingError,
-        zipfile.BadZipFile,
-    ) as err:
+    except UNREADABLE_CHECKPOINT as err:
         first = (str(err).strip().splitlines() or [""])[0]
         raise DataError(
             f"{p}: not a flightlab training checkpoint ({type(err).__name__}: {first})"

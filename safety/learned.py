@@ -41,6 +41,7 @@ import math
 import os
 import pickle
 import time
+import zipfile
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -706,6 +707,21 @@ def save_checkpoint(
     torch_save_atomic(payload, Path(path))
 
 
+#: What ``torch.load(..., weights_only=True)`` and reading the loaded dict raise for a file that is
+#: not the checkpoint expected (truncated, foreign, another format): turned into a DataError.
+UNREADABLE_CHECKPOINT = (
+    KeyError,
+    RuntimeError,
+    ValueError,
+    TypeError,
+    AttributeError,
+    EOFError,
+    OSError,
+    pickle.UnpicklingError,
+    zipfile.BadZipFile,
+)
+
+
 def torch_save_atomic(obj: Any, path: Path) -> None:
     """``torch.save`` to a temporary file beside ``path``, then rename: a reader never sees a
     half-written file (a kill leaves the old one)."""
@@ -780,16 +796,8 @@ def load_checkpoint(path: str) -> Checkpoint:
         )
     except DataError:
         raise
-    except (
-        KeyError,
-        RuntimeError,
-        ValueError,
-        TypeError,
-        AttributeError,
-        EOFError,
-        pickle.UnpicklingError,
-    ) as err:
-        first = str(err).strip().splitlines()[0] if str(err).strip() else ""
+    except UNREADABLE_CHECKPOINT as err:
+        first = (str(err).strip().splitlines() or [""])[0]
         raise DataError(
             f"{p}: not a flightlab CBF checkpoint ({type(err).__name__}: {first})"
         ) from None
