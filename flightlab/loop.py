@@ -205,37 +205,18 @@ class ControlLoop:
                 plant.command(executed)
                 names = [s.name for s in result.steps if s.intervened]
                 reasons = [s.reason for s in result.steps if s.intervened]
-                tick = rec.tick(
-                    episode=ep,
-                    step=step,
-                    t_s=obs.t_s,
-                    state=obs.state,
-                    stamp=obs.stamp_s,
-                    proposed=proposed,
-                    executed=executed,
-                    reward=r,
-                    terminal=TERMINAL_NONE,
-                    intervened=",".join(names),
-                    compute_s=compute_s,
-                    deadline_met=compute_s <= budget,
-                    hold=hold,
-                    layers=result.steps,
-                )
-                self.telemetry.tick(
-                    TickFrame(
-                        tick=tick,
-                        episode=ep,
-                        step=step,
-                        t_s=obs.t_s,
-                        state=obs.state,
-                        stamp_s=obs.stamp_s,
-                        proposed=proposed,
-                        executed=executed,
-                        reasons=tuple(s.reason for s in result.steps),
-                        compute_s=compute_s,
-                        hold=hold,
-                        terminal=TERMINAL_NONE,
-                    )
+                self._record_tick(
+                    ep,
+                    step,
+                    obs,
+                    proposed,
+                    executed,
+                    r,
+                    TERMINAL_NONE,
+                    result.steps,
+                    compute_s,
+                    hold,
+                    budget,
                 )
                 acc.add_state(obs.state)
                 acc.add_step(
@@ -258,21 +239,37 @@ class ControlLoop:
             acc.add_episode(ep, step, ret, False, "interrupted")
             return "interrupted", "operator interrupt (Ctrl-C)"
 
-    def _terminal_row(self, ep: int, step: int, obs: Any, r: float, terminal: int) -> None:
+    def _record_tick(
+        self,
+        ep: int,
+        step: int,
+        obs: Any,
+        proposed: np.ndarray | None,
+        executed: np.ndarray | None,
+        r: float,
+        terminal: int,
+        steps: tuple | list,
+        compute_s: float,
+        hold: bool,
+        budget: float | None,
+    ) -> None:
+        """One tick into the records and the same tick to the telemetry (``budget`` None: a
+        terminal row, which has no layers and no deadline)."""
         tick = self.recorder.tick(
             episode=ep,
             step=step,
             t_s=obs.t_s,
             state=obs.state,
             stamp=obs.stamp_s,
-            proposed=None,
-            executed=None,
+            proposed=proposed,
+            executed=executed,
             reward=r,
             terminal=terminal,
-            intervened="",
-            compute_s=0.0,
-            deadline_met=True,
-            hold=False,
+            intervened=",".join(s.name for s in steps if s.intervened),
+            compute_s=compute_s,
+            deadline_met=True if budget is None else compute_s <= budget,
+            hold=hold,
+            layers=tuple(steps),
         )
         self.telemetry.tick(
             TickFrame(
@@ -282,12 +279,15 @@ class ControlLoop:
                 t_s=obs.t_s,
                 state=obs.state,
                 stamp_s=obs.stamp_s,
-                proposed=None,
-                executed=None,
-                reasons=(),
-                compute_s=0.0,
-                hold=False,
+                proposed=proposed,
+                executed=executed,
+                reasons=tuple(s.reason for s in steps),
+                compute_s=compute_s,
+                hold=hold,
                 terminal=terminal,
             )
         )
+
+    def _terminal_row(self, ep: int, step: int, obs: Any, r: float, terminal: int) -> None:
+        self._record_tick(ep, step, obs, None, None, r, terminal, (), 0.0, False, None)
         self.acc.add_state(obs.state)
