@@ -2,11 +2,15 @@
 network sizes and batch size (measured in this run), and environment steps per second during
 training (flying a batch through each arm's chain, updates excluded).
 
+Ours runs twice: eager (the default) and with ``td3.compile`` (torch.compile; its one-off compile
+is done before timing and reported apart).
+
 Run: ``python bench/bench_td3.py`` (needs ``pip install stable-baselines3``; both on one thread).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import platform
 import tempfile
 import time
@@ -21,10 +25,15 @@ from flightlab.td3 import TD3, ReplayBuffer
 from flightlab.train import Trainer
 
 ROOT = Path(__file__).resolve().parent.parent
-N_UPDATES = 600
+
+
+ROUNDS = 9  # alternated rounds of ROUND_UPDATES updates per learner; medians reported
+ROUND_UPDATES = 150
 
 
 def ours(n_obs, n_act, cfg):
+    """A TD3 of ours on a filled buffer: returns (one round -> updates/s, warm-up s)."""
+    t0 = time.perf_counter()
     agent = TD3(n_obs, n_act, cfg)
     buf = ReplayBuffer(20000, n_obs, n_act)
     rng = np.random.default_rng(0)
@@ -37,17 +46,24 @@ def ours(n_obs, n_act, cfg):
             rng.normal(size=(100, n_obs)),
             np.zeros(100),
         )
-    for _ in range(50):
+    for _ in range(50):  # warm-up; with td3.compile this compiles
         agent.update(buf.sample(cfg.batch_size, rng))
-    t0 = time.perf_counter()
-    for _ in range(N_UPDATES):
-        agent.update(buf.sample(cfg.batch_size, rng))
-    return N_UPDATES / (time.perf_counter() - t0)
+    warm_s = time.perf_counter() - t0
+
+    def round_() -> float:
+        t = time.perf_counter()
+        for _ in range(ROUND_UPDATES):
+            agent.update(buf.sample(cfg.batch_size, rng))
+        return ROUND_UPDATES / (time.perf_counter() - t)
+
+    return round_, warm_s
 
 
 def sb3(n_obs, n_act, cfg):
+    """stable-baselines3's TD3 with the same sizes: returns one round -> updates/s."""
     import gymnasium as gym
     from stable_baselines3 import TD3 as SB3TD3
+    from stable_baselines3.common.logger import configure
 
     class Dummy(gym.Env):
         observation_space = gym.spaces.Box(-1, 1, (n_obs,), np.float32)
@@ -68,8 +84,6 @@ def sb3(n_obs, n_act, cfg):
         device="cpu",
         verbose=0,
     )
-    from stable_baselines3.common.logger import configure
-
     model.set_logger(configure(None, []))
     rng = np.random.default_rng(0)
     for _ in range(10000):
@@ -82,9 +96,13 @@ def sb3(n_obs, n_act, cfg):
             [{}],
         )
     model.train(gradient_steps=50, batch_size=cfg.batch_size)
-    t0 = time.perf_counter()
-    model.train(gradient_steps=N_UPDATES, batch_size=cfg.batch_size)
-    return N_UPDATES / (time.perf_counter() - t0)
+
+    def round_() -> float:
+        t = time.perf_counter()
+        model.train(gradient_steps=ROUND_UPDATES, batch_size=cfg.batch_size)
+        return ROUND_UPDATES / (time.perf_counter() - t)
+
+    return round_
 
 
 def env_steps_per_s(mission, arm):
@@ -110,17 +128,21 @@ def main() -> None:
     m = load_mission(ROOT / "missions/collision.yaml")
     n_obs, n_act = obs_dim(m), 2 * m.n_agents
     for hidden in ((64, 64), (256, 256)):
-        import dataclasses
-
         cfg = dataclasses.replace(m.td3, hidden=hidden)
-        # Alternated three times; the medians are reported (the machine may not be idle).
-        runs = [(sb3(n_obs, n_act, cfg), ours(n_obs, n_act, cfg)) for _ in range(3)]
-        base = float(np.median([r[0] for r in runs]))
-        mine = float(np.median([r[1] for r in runs]))
+        base_round = sb3(n_obs, n_act, cfg)
+        eager_round, _ = ours(n_obs, n_act, cfg)
+        compiled_round, compile_s = ours(n_obs, n_act, dataclasses.replace(cfg, compile=True))
+        # Short rounds alternated between the three, medians reported: the machine's speed
+        # drifts by 10-20 % over seconds, which a single long run per learner would mistake for
+        # a difference between them.
+        rounds = [(base_round(), eager_round(), compiled_round()) for _ in range(ROUNDS)]
+        base, eager, comp = (float(np.median([r[k] for r in rounds])) for k in range(3))
         print(
             f"[td3] hidden {hidden}, batch {cfg.batch_size}, obs {n_obs}, act {n_act}: "
-            f"stable-baselines3 {base:,.0f} updates/s (1.00x), flightlab {mine:,.0f} updates/s "
-            f"({mine / base:.2f}x); median of 3 alternated runs"
+            f"stable-baselines3 {base:,.0f} updates/s (1.00x), flightlab {eager:,.0f} updates/s "
+            f"({eager / base:.2f}x), flightlab td3.compile {comp:,.0f} updates/s "
+            f"({comp / base:.2f}x; compile and warm-up {compile_s:.1f} s); "
+            f"medians of {ROUNDS} alternated rounds of {ROUND_UPDATES} updates"
         )
     for arm in ("rl", "cbf+shield"):
         print(

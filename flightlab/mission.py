@@ -500,6 +500,15 @@ class TD3Config:
     #: safety chain) or ``proposed`` (the policy's own output; the chain is then part of the
     #: environment). See flightlab/td3.py.
     learn_from: str = "executed"
+    #: Weight beta of the actor's intervention term: on transitions where the safety chain
+    #: changed the proposal, beta * mean|Q| * ||pi(s) - executed||^2 is added to the actor's loss
+    #: (TD3+BC's form, Fujimoto & Gu 2021), so the actor learns to propose what the chain lets
+    #: through and its proposals stay where the critic has data. 0: plain TD3.
+    intervention_bc: float = spec(0.0, lo=0.0)
+    #: Compile the update with torch.compile (inductor; needs a C++ compiler): the same
+    #: arithmetic, fused into a few kernels, after a one-off compile of tens of seconds per
+    #: process (cached on disk). See bench/bench_td3.py for what it buys.
+    compile: bool = False
 
     def __post_init__(self) -> None:
         if not self.hidden or any(w < 1 for w in self.hidden):

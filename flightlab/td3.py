@@ -30,6 +30,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from flightlab.errors import ConfigError
 from flightlab.mission import TD3Config
 
 
@@ -41,19 +42,37 @@ class Batch(NamedTuple):
     reward: torch.Tensor
     next_obs: torch.Tensor
     terminated: torch.Tensor  # 1.0 where s' is terminal (no bootstrap); truncation is not
+    #: The executed action, and 1.0 where the chain changed the policy's proposal; filled only
+    #: when the actor's intervention term needs them (``td3.intervention_bc`` > 0).
+    executed: torch.Tensor | None = None
+    intervened: torch.Tensor | None = None
 
 
 class ReplayBuffer:
-    """A ring buffer of transitions, numpy-backed."""
+    """A ring buffer of transitions, numpy-backed.
+
+    All fields of a transition sit in one row of one array (``obs``, ``action`` ... are column
+    views of it), so a mini-batch is one gather of rows: sampling 256 of 100,000 transitions took
+    about 60 us as six gathers from six arrays, and about 15 us as one.
+    """
+
+    _FIELDS = ("obs", "next_obs", "action", "proposed", "reward", "terminated")
 
     def __init__(self, capacity: int, obs_dim: int, act_dim: int) -> None:
         self.capacity = int(capacity)
-        self.obs = np.zeros((capacity, obs_dim), np.float32)
-        self.next_obs = np.zeros((capacity, obs_dim), np.float32)
-        self.action = np.zeros((capacity, act_dim), np.float32)
-        self.proposed = np.zeros((capacity, act_dim), np.float32)
-        self.reward = np.zeros(capacity, np.float32)
-        self.terminated = np.zeros(capacity, np.float32)
+        widths = (obs_dim, obs_dim, act_dim, act_dim, 1, 1)
+        self._rows = np.zeros((capacity, sum(widths)), np.float32)
+        self._cols: dict[str, slice] = {}
+        start = 0
+        for name, w in zip(self._FIELDS, widths):
+            self._cols[name] = slice(start, start + w)
+            start += w
+        self.obs = self._rows[:, self._cols["obs"]]
+        self.next_obs = self._rows[:, self._cols["next_obs"]]
+        self.action = self._rows[:, self._cols["action"]]
+        self.proposed = self._rows[:, self._cols["proposed"]]
+        self.reward = self._rows[:, self._cols["reward"].start]
+        self.terminated = self._rows[:, self._cols["terminated"].start]
         self.pos = 0
         self.full = False
 
@@ -81,24 +100,38 @@ class ReplayBuffer:
             self.pos = (self.pos + 1) % self.capacity
             self.full = self.full or self.pos == 0
 
-    def sample(self, n: int, rng: np.random.Generator, action: str = "executed") -> Batch:
+    def sample(
+        self,
+        n: int,
+        rng: np.random.Generator,
+        action: str = "executed",
+        interventions: bool = False,
+    ) -> Batch:
         """A uniform mini-batch; ``action``: which stored action fills ``Batch.action``
-        (``executed`` or ``proposed``)."""
+        (``executed`` or ``proposed``); ``interventions``: also fill ``Batch.executed`` and
+        ``Batch.intervened`` (where executed and proposed differ by more than 1e-6)."""
         idx = rng.integers(0, len(self), n)
-        t = torch.from_numpy
+        rows = torch.from_numpy(np.take(self._rows, idx, axis=0))
+        c = self._cols
+        executed = rows[:, c["action"]]
+        proposed = rows[:, c["proposed"]]
+        extra: tuple = ()
+        if interventions:
+            changed = (executed - proposed).abs().amax(dim=1) > 1e-6
+            extra = (executed, changed.float())
         return Batch(
-            t(self.obs[idx]),
-            t((self.action if action == "executed" else self.proposed)[idx]),
-            t(self.reward[idx]),
-            t(self.next_obs[idx]),
-            t(self.terminated[idx]),
+            rows[:, c["obs"]],
+            executed if action == "executed" else proposed,
+            rows[:, c["reward"].start],
+            rows[:, c["next_obs"]],
+            rows[:, c["terminated"].start],
+            *extra,
         )
 
     def state_dict(self) -> dict:
         """Arrays (as tensors, loadable with ``weights_only=True``) and position."""
         n = len(self)
-        arrays = ("obs", "next_obs", "action", "proposed", "reward", "terminated")
-        out: dict = {k: torch.from_numpy(getattr(self, k)[:n].copy()) for k in arrays}
+        out: dict = {k: torch.from_numpy(getattr(self, k)[:n].copy()) for k in self._FIELDS}
         return out | {"pos": self.pos, "full": self.full}
 
     def load_state_dict(self, d: dict) -> None:
@@ -109,7 +142,7 @@ class ReplayBuffer:
                 f"a buffer of {n} x {tuple(d['obs'].shape[1:])} does not fit "
                 f"{self.capacity} x {self.obs.shape[1:]}"
             )
-        for key in ("obs", "next_obs", "action", "proposed", "reward", "terminated"):
+        for key in self._FIELDS:
             v = d[key]
             getattr(self, key)[:n] = v.numpy() if isinstance(v, torch.Tensor) else v
         self.pos, self.full = int(d["pos"]), bool(d["full"])
@@ -237,6 +270,22 @@ class FlatAdam:
         torch.sqrt(self.v, out=self._denom).div_(math.sqrt(bc2)).add_(self.eps)
         self.params.addcdiv_(self.m, self._denom, value=-self.lr / bc1)
 
+    def next_step_sizes(self) -> torch.Tensor:
+        """Count a step and return ``(lr / bc1, 1 / sqrt(bc2))`` for :meth:`functional_step`."""
+        self.t += 1
+        bc1 = 1.0 - self.b1**self.t
+        bc2 = 1.0 - self.b2**self.t
+        return torch.tensor((self.lr / bc1, 1.0 / math.sqrt(bc2)))
+
+    def functional_step(self, grad: torch.Tensor, step_sizes: torch.Tensor) -> None:
+        """:meth:`step` with the bias corrections passed as a tensor (traceable by
+        torch.compile without a recompile per step); ``step_sizes`` from
+        :meth:`next_step_sizes`."""
+        self.m.lerp_(grad, 1.0 - self.b1)
+        self.v.mul_(self.b2).addcmul_(grad, grad, value=1.0 - self.b2)
+        denom = self.v.sqrt() * step_sizes[1] + self.eps
+        self.params.sub_(self.m / denom * step_sizes[0])
+
     def state_dict(self) -> dict:
         """Moments and step count."""
         return {"m": self.m.clone(), "v": self.v.clone(), "t": self.t}
@@ -276,6 +325,14 @@ class TD3:
         self.actor_opt = FlatAdam(self._actor_flat, cfg.actor_lr)
         self.critic_opt = FlatAdam(self._critic_flat, cfg.critic_lr)
         self.n_updates = 0
+        self._actor_shapes = [p.shape for p in self.actor.parameters()]
+        self._critic_shapes = [p.shape for p in self.critic.parameters()]
+        self._step = None
+        if cfg.compile:
+            # The same arithmetic as the eager update (tested close), traced from the flat
+            # buffers so that inductor fuses the ~100 small operations into a few kernels; one
+            # graph per kind of update (critic only, critic and actor).
+            self._step = torch.compile(self._traced_update, fullgraph=True, dynamic=False)
 
     def target(self, batch: Batch) -> torch.Tensor:
         """y = r + gamma (1 - terminated) min_i Q'_i(s', pi'(s') + clip(N(0, sigma~), -c, c))."""
@@ -298,9 +355,22 @@ class TD3:
         network sizes building autograd's graph costs more than the arithmetic.
 
         - critic: sum over both critics of mean_b (Q_i(s, a) - y)^2, with y from :meth:`target`;
-        - actor: -mean_b Q_1(s, pi(s)), gradients to the actor's weights only.
+        - actor: -mean_b Q_1(s, pi(s)), gradients to the actor's weights only; with
+          ``td3.intervention_bc`` = beta > 0 plus the intervention term of :func:`actor_grads`.
         """
         cfg = self.cfg
+        if self._step is not None:
+            try:
+                return self._compiled_update(batch)
+            except Exception as e:  # torch._dynamo is imported once compile is on
+                if not isinstance(e, torch._dynamo.exc.TorchDynamoException):
+                    raise
+                first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+                raise ConfigError(
+                    "td3.compile",
+                    f"torch.compile failed ({first[:200]}); it needs a working C++ compiler "
+                    "(g++ on PATH, or CXX); set td3.compile: false to train without it",
+                ) from None
         y = self.target(batch)
         with torch.no_grad():
             _, per_critic, q = critic_grads(
@@ -314,13 +384,86 @@ class TD3:
                 "values/qf1": float(q[0].mean()),
             }
             if self.n_updates % cfg.policy_delay == 0:
+                bc = None
+                if cfg.intervention_bc > 0 and batch.intervened is not None:
+                    bc = (cfg.intervention_bc, batch.executed, batch.intervened)
                 _, actor_loss = actor_grads(
-                    self.actor, self.critic, batch.obs, out=self._actor_grad_views
+                    self.actor, self.critic, batch.obs, out=self._actor_grad_views, bc=bc
                 )
                 self.actor_opt.step(self._actor_grad)
                 self.soft_update()
                 metrics["losses/actor_loss"] = float(actor_loss)
         return metrics
+
+    @torch.no_grad()
+    def _compiled_update(self, batch: Batch) -> dict[str, float]:
+        """:meth:`update` through the compiled step (``td3.compile``)."""
+        cfg = self.cfg
+        self.n_updates += 1
+        with_actor = self.n_updates % cfg.policy_delay == 0
+        critic_sizes = self.critic_opt.next_step_sizes()
+        bc = with_actor and cfg.intervention_bc > 0 and batch.intervened is not None
+        per_critic, q1, actor_loss = self._step(
+            batch.obs,
+            batch.action,
+            batch.reward,
+            batch.next_obs,
+            batch.terminated,
+            torch.randn_like(batch.action),
+            critic_sizes,
+            self.actor_opt.next_step_sizes() if with_actor else critic_sizes,
+            batch.executed if bc else None,
+            batch.intervened if bc else None,
+            with_actor,
+        )
+        metrics = {
+            "losses/qf1_loss": float(per_critic[0]),
+            "losses/qf2_loss": float(per_critic[1]),
+            "values/qf1": float(q1),
+        }
+        if with_actor:
+            metrics["losses/actor_loss"] = float(actor_loss)
+        return metrics
+
+    def _traced_update(
+        self,
+        obs: torch.Tensor,
+        action: torch.Tensor,
+        reward: torch.Tensor,
+        next_obs: torch.Tensor,
+        terminated: torch.Tensor,
+        noise: torch.Tensor,
+        critic_sizes: torch.Tensor,
+        actor_sizes: torch.Tensor,
+        executed: torch.Tensor | None,
+        intervened: torch.Tensor | None,
+        with_actor: bool,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """One update on the flat buffers, in the eager update's order (what torch.compile
+        traces): target, critic gradients, the critics' Adam step; with ``with_actor`` then the
+        actor's gradients (through the updated critic), its Adam step and the soft updates."""
+        cfg = self.cfg
+        at = _split(self._actor_target_flat, self._actor_shapes)
+        noise = (noise * cfg.policy_noise).clamp(-cfg.noise_clip, cfg.noise_clip)
+        next_action = _actor_forward(at[0::2], at[1::2], next_obs, fused=True) + noise
+        ct = _split(self._critic_target_flat, self._critic_shapes)
+        n = len(ct) // 2
+        q_next = _critic_forward(ct[:n], ct[n:], next_obs, next_action.clamp(-1.0, 1.0), True)
+        y = reward + cfg.gamma * (1.0 - terminated) * q_next.min(dim=0).values
+        c = _split(self._critic_flat, self._critic_shapes)
+        grads, per_critic, q = _critic_grads(c[:n], c[n:], obs, action, y, fused=True)
+        self.critic_opt.functional_step(torch.cat([g.reshape(-1) for g in grads]), critic_sizes)
+        if not with_actor:
+            return per_critic, q[0].mean(), None
+        a = _split(self._actor_flat, self._actor_shapes)
+        bc = None if intervened is None else (cfg.intervention_bc, executed, intervened)
+        grads, actor_loss = _actor_grads(
+            a[0::2], a[1::2], [w[0] for w in c[:n]], [b[0] for b in c[n:]], obs, bc=bc, fused=True
+        )
+        self.actor_opt.functional_step(torch.cat([g.reshape(-1) for g in grads]), actor_sizes)
+        self._actor_target_flat.lerp_(self._actor_flat, cfg.tau)
+        self._critic_target_flat.lerp_(self._critic_flat, cfg.tau)
+        return per_critic, q[0].mean(), actor_loss
 
     @torch.no_grad()
     def soft_update(self) -> None:
@@ -356,17 +499,68 @@ class TD3:
         self.n_updates = int(d["n_updates"])
 
 
+def _split(flat: torch.Tensor, shapes: list[torch.Size]) -> list[torch.Tensor]:
+    """Views of ``flat`` with ``shapes``, in order."""
+    out, offset = [], 0
+    for shape in shapes:
+        n = math.prod(shape)
+        out.append(flat[offset : offset + n].view(shape))
+        offset += n
+    return out
+
+
+def _affine(b: torch.Tensor, x: torch.Tensor, w: torch.Tensor, fused: bool) -> torch.Tensor:
+    """``x @ w + b`` (``w``: ``(in, out)``, or stacked ``(2, in, out)`` with ``x`` ``(2, B, in)``).
+
+    ``fused`` (the compiled update): a matmul and an add that inductor merges into the next
+    pointwise kernel, and a one-output layer as a multiply and a sum, which fuse too, instead of
+    a GEMM call and a copy of the broadcast bias. The same values, in another order of summation.
+    """
+    if not fused:
+        return torch.baddbmm(b, x, w) if x.dim() == 3 else torch.addmm(b, x, w)
+    if w.shape[-1] == 1:
+        return (x * w[..., 0].unsqueeze(-2)).sum(-1, keepdim=True) + b
+    return torch.matmul(x, w) + b
+
+
 def _linears(actor: Actor) -> list[nn.Linear]:
     return [m for m in actor.net if isinstance(m, nn.Linear)]
 
 
+def _actor_layers(actor: Actor) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+    lin = _linears(actor)
+    return [m.weight for m in lin], [m.bias for m in lin]
+
+
 def actor_forward(actor: Actor, obs: torch.Tensor) -> torch.Tensor:
     """The actor's forward pass without module dispatch (the same arithmetic as ``actor(obs)``)."""
-    lin = _linears(actor)
+    return _actor_forward(*_actor_layers(actor), obs)
+
+
+def _actor_forward(
+    ws: list[torch.Tensor], bs: list[torch.Tensor], obs: torch.Tensor, fused: bool = False
+) -> torch.Tensor:
+    """The actor with weights ``ws`` ``(out, in)`` and biases ``bs``."""
     x = obs
-    for m in lin[:-1]:
-        x = torch.addmm(m.bias, x, m.weight.t()).relu_()
-    return torch.addmm(lin[-1].bias, x, lin[-1].weight.t()).tanh_()
+    for w, b in zip(ws[:-1], bs[:-1]):
+        x = _affine(b, x, w.t(), fused).relu_()
+    return _affine(bs[-1], x, ws[-1].t(), fused).tanh_()
+
+
+def _critic_forward(
+    ws: list[torch.Tensor],
+    bs: list[torch.Tensor],
+    obs: torch.Tensor,
+    action: torch.Tensor,
+    fused: bool = False,
+) -> torch.Tensor:
+    """Both critics, ``(2, B)``, with stacked weights ``ws`` ``(2, in, out)`` and biases ``bs``."""
+    x = torch.cat([obs, action], dim=-1).unsqueeze(0).expand(2, -1, -1)
+    for k, (w, b) in enumerate(zip(ws, bs)):
+        x = _affine(b, x, w, fused)
+        if k < len(ws) - 1:
+            x = x.relu_()
+    return x[..., 0]
 
 
 @torch.no_grad()
@@ -385,12 +579,24 @@ def critic_grads(
     masked where the ReLU was off. With ``out`` (tensors shaped like the parameters) the
     gradients are written there.
     """
+    return _critic_grads(list(critic.weights), list(critic.biases), obs, action, y, out)
+
+
+def _critic_grads(
+    ws: list[torch.Tensor],
+    bs: list[torch.Tensor],
+    obs: torch.Tensor,
+    action: torch.Tensor,
+    y: torch.Tensor,
+    out: list[torch.Tensor] | None = None,
+    fused: bool = False,
+) -> tuple[tuple[torch.Tensor, ...], torch.Tensor, torch.Tensor]:
     n_batch = obs.shape[0]
     x = torch.cat([obs, action], dim=-1).unsqueeze(0).expand(2, -1, -1)
     inputs = [x]
-    n = len(critic.weights)
-    for k, (w, b) in enumerate(zip(critic.weights, critic.biases)):
-        x = torch.baddbmm(b, x, w)
+    n = len(ws)
+    for k, (w, b) in enumerate(zip(ws, bs)):
+        x = _affine(b, x, w, fused)
         if k < n - 1:
             x = x.relu_()
             inputs.append(x)
@@ -398,59 +604,99 @@ def critic_grads(
     diff = q - y
     per_critic = (diff * diff).mean(dim=1)
     dz = (diff * (2.0 / n_batch)).unsqueeze(-1)
-    grads = out if out is not None else [torch.empty_like(p) for p in critic.parameters()]
+    dws: list[torch.Tensor] = [dz] * n
+    dbs: list[torch.Tensor] = [dz] * n
     for k in range(n - 1, -1, -1):
         h = inputs[k]
-        torch.bmm(h.transpose(1, 2), dz, out=grads[k])
-        torch.sum(dz, dim=1, keepdim=True, out=grads[n + k])
+        if out is None:  # functional (what torch.compile traces)
+            dws[k] = torch.bmm(h.transpose(1, 2), dz)
+            dbs[k] = torch.sum(dz, dim=1, keepdim=True)
+        else:
+            dws[k] = torch.bmm(h.transpose(1, 2), dz, out=out[k])
+            dbs[k] = torch.sum(dz, dim=1, keepdim=True, out=out[n + k])
         if k > 0:
             # ReLU's backward: pass the gradient where the unit was on (h > 0).
-            dz = torch.ops.aten.threshold_backward(
-                torch.bmm(dz, critic.weights[k].transpose(1, 2)), h, 0.0
-            )
-    return tuple(grads), per_critic, q
+            dz = torch.ops.aten.threshold_backward(torch.bmm(dz, ws[k].transpose(1, 2)), h, 0.0)
+    return (*dws, *dbs), per_critic, q
 
 
 @torch.no_grad()
 def actor_grads(
-    actor: Actor, critic: TwinCritic, obs: torch.Tensor, out: list[torch.Tensor] | None = None
+    actor: Actor,
+    critic: TwinCritic,
+    obs: torch.Tensor,
+    out: list[torch.Tensor] | None = None,
+    bc: tuple[float, torch.Tensor, torch.Tensor] | None = None,
 ) -> tuple[tuple[torch.Tensor, ...], torch.Tensor]:
     """Gradients of ``-mean_b Q_1(s, pi(s))`` to the actor's parameters, by hand.
 
     Returns ``(grads in actor.parameters() order, loss)``. The gradient flows back through Q_1 to
     its action input (the critic's own gradients are not formed), through the tanh
     (``1 - a^2``) and the actor's layers as in :func:`critic_grads`.
+
+    ``bc = (beta, executed, intervened)`` adds the intervention term
+    ``beta * mean_b|Q_1| * mean_b intervened_b * ||pi(s_b) - executed_b||^2`` (``mean|Q_1|``
+    held constant, as TD3+BC's normalisation, Fujimoto & Gu 2021): where the safety chain
+    rewrote the policy's proposal, the actor is pulled toward what was executed. An action the
+    chain always rewrites is never executed, so the critic's value of it is extrapolation; the
+    term keeps the proposals where the critic has data. Scaled by ``mean|Q|`` so ``beta`` is
+    free of the reward's scale.
     """
+    aws, abs_ = _actor_layers(actor)
+    cws = [w[0] for w in critic.weights]
+    cbs = [b[0] for b in critic.biases]
+    return _actor_grads(aws, abs_, cws, cbs, obs, out, bc)
+
+
+def _actor_grads(
+    aws: list[torch.Tensor],
+    abs_: list[torch.Tensor],
+    cws: list[torch.Tensor],
+    cbs: list[torch.Tensor],
+    obs: torch.Tensor,
+    out: list[torch.Tensor] | None = None,
+    bc: tuple[float, torch.Tensor, torch.Tensor] | None = None,
+    fused: bool = False,
+) -> tuple[tuple[torch.Tensor, ...], torch.Tensor]:
+    """:func:`actor_grads` on the actor's ``(out, in)`` weights and critic 1's ``(in, out)``."""
     n_batch, n_obs = obs.shape
-    lin = _linears(actor)
     a_in = [obs]
     x = obs
-    for m in lin[:-1]:
-        x = torch.addmm(m.bias, x, m.weight.t()).relu_()
+    for w, b in zip(aws[:-1], abs_[:-1]):
+        x = _affine(b, x, w.t(), fused).relu_()
         a_in.append(x)
-    action = torch.addmm(lin[-1].bias, x, lin[-1].weight.t()).tanh_()
-    ws = [w[0] for w in critic.weights]
-    bs = [b[0] for b in critic.biases]
+    action = _affine(abs_[-1], x, aws[-1].t(), fused).tanh_()
     x = torch.cat([obs, action], dim=-1)
     c_in = [x]
-    for k, (w, b) in enumerate(zip(ws, bs)):
-        x = torch.addmm(b, x, w)
-        if k < len(ws) - 1:
+    for k, (w, b) in enumerate(zip(cws, cbs)):
+        x = _affine(b, x, w, fused)
+        if k < len(cws) - 1:
             x = x.relu_()
             c_in.append(x)
     loss = -x.mean()
     dz = torch.full_like(x, -1.0 / n_batch)
-    for k in range(len(ws) - 1, 0, -1):
-        dz = torch.ops.aten.threshold_backward(dz @ ws[k].t(), c_in[k], 0.0)
-    d_action = dz @ ws[0][n_obs:].t()
+    for k in range(len(cws) - 1, 0, -1):
+        dz = torch.ops.aten.threshold_backward(dz @ cws[k].t(), c_in[k], 0.0)
+    d_action = dz @ cws[0][n_obs:].t()
+    if bc is not None:
+        beta, executed, intervened = bc
+        scale = beta * x.abs().mean()
+        diff = action - executed
+        loss = loss + scale * (intervened * (diff * diff).sum(dim=1)).mean()
+        d_action = d_action + diff * (intervened * (2.0 / n_batch) * scale).unsqueeze(1)
     dz = d_action * (1.0 - action * action)
-    grads = out if out is not None else [torch.empty_like(p) for p in actor.parameters()]
-    for k in range(len(lin) - 1, -1, -1):
+    n = len(aws)
+    grads: list[torch.Tensor] = [dz] * (2 * n)
+    for k in range(n - 1, -1, -1):
         h = a_in[k]
-        torch.mm(dz.t(), h, out=grads[2 * k])  # weight (out, in)
-        torch.sum(dz, dim=0, out=grads[2 * k + 1])  # bias
+        if out is None:
+            grads[2 * k] = torch.mm(dz.t(), h)  # weight (out, in)
+            grads[2 * k + 1] = torch.sum(dz, dim=0)  # bias
+        else:
+            grads[2 * k] = torch.mm(dz.t(), h, out=out[2 * k])
+            grads[2 * k + 1] = torch.sum(dz, dim=0, out=out[2 * k + 1])
         if k > 0:
-            dz = torch.ops.aten.threshold_backward(dz @ lin[k].weight, h, 0.0)
+            dz = torch.ops.aten.threshold_backward(dz @ aws[k], h, 0.0)
     return tuple(grads), loss
 
 

@@ -457,7 +457,12 @@ class Trainer:
                 n_updates = int(self.cfg.utd * (self.total_steps - steps_before))
                 for _ in range(n_updates):
                     metrics = self.agent.update(
-                        self.buffer.sample(self.cfg.batch_size, self.rng, self.cfg.learn_from)
+                        self.buffer.sample(
+                            self.cfg.batch_size,
+                            self.rng,
+                            self.cfg.learn_from,
+                            self.cfg.intervention_bc > 0,
+                        )
                     )
             self.batches += 1
             refit = False
@@ -672,7 +677,12 @@ def train_from_runs(runs: list[Path], init: Path, out: Path, updates: int | None
     n = updates if updates is not None else max(1, int(mission.td3.utd * added))
     for _ in range(n):
         trainer.agent.update(
-            trainer.buffer.sample(mission.td3.batch_size, trainer.rng, mission.td3.learn_from)
+            trainer.buffer.sample(
+                mission.td3.batch_size,
+                trainer.rng,
+                mission.td3.learn_from,
+                mission.td3.intervention_bc > 0,
+            )
         )
     out.mkdir(parents=True, exist_ok=True)
     import shutil

@@ -234,3 +234,85 @@ def test_update_equals_a_plain_autograd_td3():
     ):
         for p, q in zip(mine.parameters(), ref.parameters(), strict=True):
             torch.testing.assert_close(p, q, rtol=1e-4, atol=1e-6)
+
+
+def test_intervention_term_gradients_equal_autograd():
+    """The actor's intervention term (td3.intervention_bc) by hand against autograd."""
+    from flightlab.td3 import actor_grads
+
+    agent = TD3(5, 4, dataclasses.replace(TD3Config(), hidden=(16, 16)), seed=6)
+    b = tiny_batch(8, n=16, obs=5, act=4)
+    executed = torch.rand(16, 4, generator=torch.Generator().manual_seed(1)) * 2 - 1
+    intervened = (torch.arange(16) % 3 == 0).float()
+    pi = agent.actor(b.obs)
+    q = agent.critic.q1(b.obs, pi)
+    scale = 0.4 * q.abs().mean().detach()
+    loss_ref = -q.mean() + scale * (intervened * ((pi - executed) ** 2).sum(dim=1)).mean()
+    ref = torch.autograd.grad(loss_ref, list(agent.actor.parameters()))
+    grads, loss = actor_grads(agent.actor, agent.critic, b.obs, bc=(0.4, executed, intervened))
+    torch.testing.assert_close(loss, loss_ref.detach())
+    for g, r in zip(grads, ref, strict=True):
+        torch.testing.assert_close(g, r)
+    # Where nothing was rewritten the term vanishes: plain TD3's gradient.
+    plain, _ = actor_grads(agent.actor, agent.critic, b.obs)
+    none, _ = actor_grads(agent.actor, agent.critic, b.obs, bc=(0.4, executed, intervened * 0))
+    for g, r in zip(none, plain, strict=True):
+        torch.testing.assert_close(g, r)
+
+
+def test_sample_marks_the_transitions_the_chain_rewrote():
+    buf = ReplayBuffer(10, 2, 2)
+    executed = np.array([[0.1, 0.2], [0.3, 0.4], [0.5, 0.6]])
+    proposed = executed.copy()
+    proposed[1, 0] = 0.9  # the chain changed the second transition's proposal
+    buf.add(np.zeros((3, 2)), executed, proposed, np.zeros(3), np.zeros((3, 2)), np.zeros(3))
+    b = buf.sample(64, np.random.default_rng(0), interventions=True)
+    changed = torch.isclose(b.executed[:, 0], torch.tensor(0.3))
+    assert changed.any() and (~changed).any()
+    torch.testing.assert_close(b.intervened, changed.float())
+    torch.testing.assert_close(b.action, b.executed)  # Q learns the executed action
+    assert buf.sample(4, np.random.default_rng(0)).intervened is None  # not asked: not formed
+
+
+@pytest.mark.slow  # compiling costs 15-35 s here; .ci/run runs it
+@pytest.mark.parametrize("bc", [0.0, 0.4])
+def test_compiled_update_equals_the_eager_update(bc):
+    """td3.compile traces the same arithmetic: five updates agree with the eager path."""
+    cfg = dataclasses.replace(
+        TD3Config(), hidden=(16, 16), policy_delay=2, tau=0.05, intervention_bc=bc
+    )
+    compiled = TD3(5, 4, dataclasses.replace(cfg, compile=True), seed=5)
+    eager = TD3(5, 4, cfg, seed=5)
+    for k in range(5):
+        b = tiny_batch(10 + k, n=32, obs=5, act=4)
+        b = b._replace(executed=b.action.flip(0), intervened=(torch.arange(32) % 2).float())
+        torch.manual_seed(k)
+        m1 = compiled.update(b)
+        torch.manual_seed(k)
+        m2 = eager.update(b)
+        assert m1.keys() == m2.keys()
+        for key in m1:
+            assert m1[key] == pytest.approx(m2[key], rel=1e-5, abs=1e-7)
+    assert compiled.n_updates == eager.n_updates == 5
+    assert compiled.actor_opt.t == eager.actor_opt.t == 2
+    for a, b in (
+        (compiled._actor_flat, eager._actor_flat),
+        (compiled._critic_flat, eager._critic_flat),
+        (compiled._actor_target_flat, eager._actor_target_flat),
+        (compiled._critic_target_flat, eager._critic_target_flat),
+        (compiled.critic_opt.v, eager.critic_opt.v),
+    ):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-7)
+
+
+@pytest.mark.slow
+def test_compile_without_a_compiler_says_what_to_set(monkeypatch):
+    import torch._inductor.config as inductor_config
+
+    from flightlab.errors import ConfigError
+
+    monkeypatch.setattr(inductor_config, "fx_graph_cache", False)
+    monkeypatch.setattr(inductor_config.cpp, "cxx", (None, "/nonexistent/g++"))
+    agent = TD3(5, 4, dataclasses.replace(TD3Config(), hidden=(7,), compile=True))
+    with pytest.raises(ConfigError, match=r"td3.compile: .*set td3.compile: false"):
+        agent.update(tiny_batch(1, n=32, obs=5, act=4))
