@@ -128,7 +128,7 @@ def main() -> None:
     m = load_mission(ROOT / "missions/collision.yaml")
     n_obs, n_act = obs_dim(m), 2 * m.n_agents
     for hidden in ((64, 64), (256, 256)):
-        cfg = dataclasses.replace(m.td3, hidden=hidden)
+        cfg = dataclasses.replace(m.td3, hidden=hidden, compile=False)
         base_round = sb3(n_obs, n_act, cfg)
         eager_round, _ = ours(n_obs, n_act, cfg)
         compiled_round, compile_s = ours(n_obs, n_act, dataclasses.replace(cfg, compile=True))

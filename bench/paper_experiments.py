@@ -1,6 +1,7 @@
 """The paper's three experiments with its three arms: one command for the whole table and plots.
 
-Run: ``python bench/paper_experiments.py [--episodes 300] [--seeds 0 1 2] [--jobs 2]``
+Run: ``python bench/paper_experiments.py [--episodes 300] [--seeds 0 1 2] [--jobs 2]
+[--experiments collision ...] [--arms cbf+shield ...]``
 (``--replot``: the table and plots again from the finished runs in ``--out``).
 Each (experiment, arm, seed) run is one ``flightlab train`` run on one core (``--jobs`` side by
 side); the table (Markdown, printed and written to ``runs/paper/results.md``) gives per arm the
@@ -105,10 +106,17 @@ def plots(out: Path, runs: list[dict]) -> list[Path]:
     return paths
 
 
+def late_success(run_dir: Path) -> float:
+    """The share of successful training episodes in the last quarter of a run."""
+    eps = [json.loads(x) for x in (run_dir / "episodes.jsonl").read_text().splitlines()]
+    last = eps[len(eps) - max(1, len(eps) // 4) :]
+    return float(np.mean([e["success"] for e in last]))
+
+
 def table(runs: list[dict]) -> str:
     lines = [
-        "| experiment | arm | collision | connectivity | obstacle | boundary | episodes with a violation | final success (last / best actor) | episodes to 90 % | wall time |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| experiment | arm | collision | connectivity | obstacle | boundary | episodes with a violation | final success (last / best actor) | episodes to 90 % | training success, last quarter | wall time |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name in EXPERIMENTS:
         for arm in ARMS:
@@ -131,11 +139,12 @@ def table(runs: list[dict]) -> str:
             )
             wall = np.mean([r["wall_s"] for r in mine])
             bad = np.mean([r["training_violation_episodes"] for r in mine])
+            late = np.mean([late_success(Path(r["run_dir"])) for r in mine])
             n_eps = np.mean([r["episodes"] for r in mine])
             lines.append(
                 f"| {name} | {arm} | {v['collision']:.0f} | {v['connectivity']:.0f} | "
                 f"{v['obstacle']:.0f} | {v['boundary']:.0f} | {bad:.0f} of {n_eps:.0f} | "
-                f"{succ:.0%} / {best:.0%} | {to90} | {wall:.0f} s |"
+                f"{succ:.0%} / {best:.0%} | {to90} | {late:.0%} | {wall:.0f} s |"
             )
     return "\n".join(lines)
 
@@ -146,6 +155,7 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--experiments", nargs="+", default=list(EXPERIMENTS))
+    ap.add_argument("--arms", nargs="+", default=list(ARMS), choices=ARMS)
     ap.add_argument("--out", default=str(ROOT / "runs" / "paper"))
     ap.add_argument(
         "--replot",
@@ -166,7 +176,7 @@ def main() -> None:
     jobs = [
         (n, a, s, args.episodes, str(out))
         for n in args.experiments
-        for a in ARMS
+        for a in args.arms
         for s in args.seeds
     ]
     with mp.get_context("spawn").Pool(args.jobs) as pool:

@@ -510,12 +510,14 @@ def cmd_train(args: argparse.Namespace) -> int:
         result = trainer.run(args.episodes, resume=args.resume)
     s = result.summary
     v = ", ".join(f"{k} {n}" for k, n in s["training_violations"].items() if n) or "none"
+    to90 = s["episodes_to_90"]
+    reached = f"first reached after {to90} episodes" if to90 is not None else "never reached"
     print(
         f"{s['mission']} arm {s['arm']} seed {s['seed']}: {s['episodes']} episodes, {s['steps']} steps, "
         f"{s['updates']} updates, {s['wall_s']:.0f} s\n"
         f"  training violation ticks: {v}\n"
-        f"  evaluation success {s['final_success_rate']:.0%}; 90% success after "
-        f"{s['episodes_to_90'] if s['episodes_to_90'] is not None else 'never'} episodes\n"
+        f"  evaluation success {s['final_success_rate']:.0%} (best batch's actor "
+        f"{s['best_actor_success_rate']:.0%}); 90% training success {reached}\n"
         f"  run directory: {out} (checkpoint.pt, episodes.jsonl, summary.json"
         f"{', recording.rrd' if telemetry.path else ''})"
     )
