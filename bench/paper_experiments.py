@@ -113,6 +113,46 @@ def late_success(run_dir: Path) -> float:
     return float(np.mean([e["success"] for e in last]))
 
 
+def seed_plots(out: Path, runs: list[dict]) -> list[Path]:
+    """Per experiment: each run's training success and the actions its chain rewrote per
+    episode, one line per seed (the means over seeds hide when a seed learns or collapses)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    for name in EXPERIMENTS:
+        mine = sorted(
+            (r for r in runs if r["mission"] == name), key=lambda r: (r["arm"], r["seed"])
+        )
+        if not mine:
+            continue
+        fig, (ax_s, ax_i) = plt.subplots(1, 2, figsize=(12, 3.8))
+        for r in mine:
+            eps = [
+                json.loads(x)
+                for x in (Path(r["run_dir"]) / "episodes.jsonl").read_text().splitlines()
+            ]
+            succ = np.array([e["success"] for e in eps], float)
+            inter = np.array([sum(e["interventions"].values()) for e in eps], float)
+            label = f"{r['arm']} seed {r['seed']}"
+            ax_s.plot(smooth(succ), label=label)
+            ax_i.plot(smooth(inter), label=label)
+        ax_s.set_title(f"{name}: training success (20-episode mean)")
+        ax_s.set_ylim(-0.05, 1.05)
+        ax_i.set_title(f"{name}: actions the chain rewrote per episode")
+        for ax in (ax_s, ax_i):
+            ax.set_xlabel("episode")
+            ax.legend(fontsize=7)
+        fig.tight_layout()
+        p = out / f"{name}-seeds.png"
+        fig.savefig(p, dpi=72)
+        plt.close(fig)
+        paths.append(p)
+    return paths
+
+
 def table(runs: list[dict]) -> str:
     lines = [
         "| experiment | arm | collision | connectivity | obstacle | boundary | episodes with a violation | final success (last / best actor) | episodes to 90 % | training success, last quarter | wall time |",
@@ -191,12 +231,42 @@ def main() -> None:
     finish(out, runs)
 
 
+def per_run(runs: list[dict]) -> str:
+    """One line per run: when it first reached 90 %, how many flight batches did, and the
+    training success and interventions per quarter of the run (does it keep what it learned?)."""
+    lines = [
+        "| experiment | arm | seed | episodes to 90 % | batches at >= 90 % | training success per quarter | interventions per episode, per quarter | final / best actor |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in sorted(runs, key=lambda r: (r["mission"], ARMS.index(r["arm"]), r["seed"])):
+        eps = [
+            json.loads(x) for x in (Path(r["run_dir"]) / "episodes.jsonl").read_text().splitlines()
+        ]
+        by_batch: dict[int, list[bool]] = {}
+        for e in eps:
+            by_batch.setdefault(e["batch"], []).append(e["success"])
+        good = sum(np.mean(v) >= 0.9 for v in by_batch.values())
+        q = max(1, len(eps) // 4)
+        quarters = [eps[i : i + q] for i in range(0, q * 4, q)]
+        succ = ", ".join(f"{np.mean([e['success'] for e in x]):.0%}" for x in quarters if x)
+        inter = ", ".join(
+            f"{np.mean([sum(e['interventions'].values()) for e in x]):.0f}" for x in quarters if x
+        )
+        to90 = r["episodes_to_90"] if r["episodes_to_90"] is not None else "never"
+        lines.append(
+            f"| {r['mission']} | {r['arm']} | {r['seed']} | {to90} | {good} of {len(by_batch)} | "
+            f"{succ} | {inter} | {r['final_success_rate']:.0%} / "
+            f"{r.get('best_actor_success_rate', r['final_success_rate']):.0%} |"
+        )
+    return "\n".join(lines)
+
+
 def finish(out: Path, runs: list[dict]) -> None:
-    text = table(runs)
+    text = table(runs) + "\n\n" + per_run(runs)
     (out / "results.md").write_text(text + "\n")
     (out / "runs.json").write_text(json.dumps(runs, indent=2))
     print(text)
-    for p in plots(out, runs):
+    for p in plots(out, runs) + seed_plots(out, runs):
         print(f"plot -> {p}")
 
 

@@ -490,6 +490,11 @@ class TD3Config:
     policy_delay: int = spec(2, lo=1)
     #: Std of the Gaussian exploration noise added to the actor's action while training.
     exploration_noise: float = spec(0.1, lo=0.0)
+    #: Correlation rho of that noise from one step to the next: n_t = rho n_(t-1) + sqrt(1 -
+    #: rho^2) sigma eps_t, an AR(1) (Ornstein-Uhlenbeck) process of std sigma. 0: independent
+    #: per step (the paper's TD3); near 1: sustained deviations over 1/(1 - rho) steps, such as
+    #: one agent giving way to the other for a while.
+    exploration_correlation: float = spec(0.0, lo=0.0, hi=0.999)
     #: Replay buffer capacity, transitions.
     buffer_size: int = spec(200_000, lo=1)
     #: Environment steps of uniformly random actions before learning starts.
@@ -505,6 +510,10 @@ class TD3Config:
     #: (TD3+BC's form, Fujimoto & Gu 2021), so the actor learns to propose what the chain lets
     #: through and its proposals stay where the critic has data. 0: plain TD3.
     intervention_bc: float = spec(0.0, lo=0.0)
+    #: Weight lambda of lambda * mean(u^2) over the actor's pre-tanh outputs u, added to its
+    #: loss: keeps the tanh out of saturation, where its gradient vanishes (an actor whose v sits
+    #: at its bound 0, tanh at -1, gets no gradient to move again). 0: plain TD3.
+    actor_preact_penalty: float = spec(0.0, lo=0.0)
     #: Compile the update with torch.compile (inductor; needs a C++ compiler): the same
     #: arithmetic, fused into a few kernels, after a one-off compile of tens of seconds per
     #: process (cached on disk). See bench/bench_td3.py for what it buys.

@@ -388,7 +388,12 @@ class TD3:
                 if cfg.intervention_bc > 0 and batch.intervened is not None:
                     bc = (cfg.intervention_bc, batch.executed, batch.intervened)
                 _, actor_loss = actor_grads(
-                    self.actor, self.critic, batch.obs, out=self._actor_grad_views, bc=bc
+                    self.actor,
+                    self.critic,
+                    batch.obs,
+                    out=self._actor_grad_views,
+                    bc=bc,
+                    preact=cfg.actor_preact_penalty,
                 )
                 self.actor_opt.step(self._actor_grad)
                 self.soft_update()
@@ -458,7 +463,14 @@ class TD3:
         a = _split(self._actor_flat, self._actor_shapes)
         bc = None if intervened is None else (cfg.intervention_bc, executed, intervened)
         grads, actor_loss = _actor_grads(
-            a[0::2], a[1::2], [w[0] for w in c[:n]], [b[0] for b in c[n:]], obs, bc=bc, fused=True
+            a[0::2],
+            a[1::2],
+            [w[0] for w in c[:n]],
+            [b[0] for b in c[n:]],
+            obs,
+            bc=bc,
+            fused=True,
+            preact=cfg.actor_preact_penalty,
         )
         self.actor_opt.functional_step(torch.cat([g.reshape(-1) for g in grads]), actor_sizes)
         self._actor_target_flat.lerp_(self._actor_flat, cfg.tau)
@@ -627,6 +639,7 @@ def actor_grads(
     obs: torch.Tensor,
     out: list[torch.Tensor] | None = None,
     bc: tuple[float, torch.Tensor, torch.Tensor] | None = None,
+    preact: float = 0.0,
 ) -> tuple[tuple[torch.Tensor, ...], torch.Tensor]:
     """Gradients of ``-mean_b Q_1(s, pi(s))`` to the actor's parameters, by hand.
 
@@ -641,11 +654,14 @@ def actor_grads(
     chain always rewrites is never executed, so the critic's value of it is extrapolation; the
     term keeps the proposals where the critic has data. Scaled by ``mean|Q|`` so ``beta`` is
     free of the reward's scale.
+
+    ``preact`` = lambda > 0 adds ``lambda * mean(u^2)`` over the actor's pre-tanh outputs ``u``
+    (``td3.actor_preact_penalty``), which keeps the tanh out of saturation.
     """
     aws, abs_ = _actor_layers(actor)
     cws = [w[0] for w in critic.weights]
     cbs = [b[0] for b in critic.biases]
-    return _actor_grads(aws, abs_, cws, cbs, obs, out, bc)
+    return _actor_grads(aws, abs_, cws, cbs, obs, out, bc, preact=preact)
 
 
 def _actor_grads(
@@ -657,6 +673,7 @@ def _actor_grads(
     out: list[torch.Tensor] | None = None,
     bc: tuple[float, torch.Tensor, torch.Tensor] | None = None,
     fused: bool = False,
+    preact: float = 0.0,
 ) -> tuple[tuple[torch.Tensor, ...], torch.Tensor]:
     """:func:`actor_grads` on the actor's ``(out, in)`` weights and critic 1's ``(in, out)``."""
     n_batch, n_obs = obs.shape
@@ -665,7 +682,8 @@ def _actor_grads(
     for w, b in zip(aws[:-1], abs_[:-1]):
         x = _affine(b, x, w.t(), fused).relu_()
         a_in.append(x)
-    action = _affine(abs_[-1], x, aws[-1].t(), fused).tanh_()
+    pre = _affine(abs_[-1], x, aws[-1].t(), fused)
+    action = torch.tanh(pre)
     x = torch.cat([obs, action], dim=-1)
     c_in = [x]
     for k, (w, b) in enumerate(zip(cws, cbs)):
@@ -685,6 +703,9 @@ def _actor_grads(
         loss = loss + scale * (intervened * (diff * diff).sum(dim=1)).mean()
         d_action = d_action + diff * (intervened * (2.0 / n_batch) * scale).unsqueeze(1)
     dz = d_action * (1.0 - action * action)
+    if preact > 0:
+        loss = loss + preact * (pre * pre).mean()
+        dz = dz + pre * (2.0 * preact / pre.numel())
     n = len(aws)
     grads: list[torch.Tensor] = [dz] * (2 * n)
     for k in range(n - 1, -1, -1):
@@ -722,6 +743,29 @@ class InferenceActor:
         for w, b in zip(self.weights[:-1], self.biases[:-1]):
             x = np.maximum(x @ w + b, 0.0)
         return np.tanh(x @ self.weights[-1] + self.biases[-1])
+
+
+class ExplorationNoise:
+    """TD3's Gaussian exploration noise of std ``sigma``, independent per step (``rho`` 0) or an
+    AR(1) (Ornstein-Uhlenbeck) process ``n_t = rho n_(t-1) + sqrt(1 - rho^2) sigma eps_t`` that
+    starts stationary, so every step's noise has std ``sigma`` and neighbouring steps correlate
+    by ``rho`` (deviations last about ``1 / (1 - rho)`` steps). One per flight of ``shape``
+    ``(n_envs, act_dim)``; with ``rho`` 0 it draws from ``rng`` as ``rng.normal(0, sigma)``
+    per step."""
+
+    def __init__(
+        self, sigma: float, rho: float, shape: tuple[int, ...], rng: np.random.Generator
+    ) -> None:
+        self.sigma, self.rho, self.shape, self.rng = float(sigma), float(rho), shape, rng
+        self._n = rng.normal(0.0, sigma, shape) if rho > 0 else None
+
+    def sample(self) -> np.ndarray:
+        """The next step's noise, ``shape``."""
+        eps = self.rng.normal(0.0, self.sigma, self.shape)
+        if self._n is None:
+            return eps
+        self._n = self.rho * self._n + math.sqrt(1.0 - self.rho**2) * eps
+        return self._n
 
 
 def to_action(a: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:

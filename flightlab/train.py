@@ -40,7 +40,7 @@ from flightlab.errors import ConfigError, DataError
 from flightlab.mission import CbfLayer, Mission, ShieldLayer
 from flightlab.observation import obs_dim, observe
 from flightlab.reward import all_at_goal, outside_workspace, reward
-from flightlab.td3 import TD3, ReplayBuffer, from_action, to_action
+from flightlab.td3 import TD3, ExplorationNoise, ReplayBuffer, from_action, to_action
 from flightlab.telemetry import NullTrainingTelemetry, TrainingTelemetry
 from safety.chain import ARMS, build_chain, select_chain
 from safety.constraints import CONSTRAINT_TYPES, SafeZone
@@ -297,6 +297,12 @@ class Trainer:
             stats = [self._new_stats() for _ in range(n_envs)]
             step = 0
             state = sim.state.copy()
+            noise = ExplorationNoise(
+                self.cfg.exploration_noise,
+                self.cfg.exploration_correlation,
+                (n_envs, self.n_act),
+                self.rng,
+            )
             while active.any():
                 obs = observe(m, state)
                 if explore and self.total_steps < self.cfg.learning_starts:
@@ -304,7 +310,7 @@ class Trainer:
                 else:
                     a = actor(obs)
                     if explore:
-                        a = a + self.rng.normal(0.0, self.cfg.exploration_noise, a.shape)
+                        a = a + noise.sample()
                     a = np.clip(a, -1.0, 1.0)
                 proposed = to_action(a, low, high)
                 executed = np.zeros_like(proposed)

@@ -236,24 +236,32 @@ def test_update_equals_a_plain_autograd_td3():
             torch.testing.assert_close(p, q, rtol=1e-4, atol=1e-6)
 
 
-def test_intervention_term_gradients_equal_autograd():
-    """The actor's intervention term (td3.intervention_bc) by hand against autograd."""
+def test_intervention_and_saturation_terms_gradients_equal_autograd():
+    """The actor's intervention term (td3.intervention_bc) and pre-tanh penalty
+    (td3.actor_preact_penalty) by hand against autograd."""
     from flightlab.td3 import actor_grads
 
     agent = TD3(5, 4, dataclasses.replace(TD3Config(), hidden=(16, 16)), seed=6)
     b = tiny_batch(8, n=16, obs=5, act=4)
     executed = torch.rand(16, 4, generator=torch.Generator().manual_seed(1)) * 2 - 1
     intervened = (torch.arange(16) % 3 == 0).float()
-    pi = agent.actor(b.obs)
+    pre = agent.actor.net[:-1](b.obs)  # before the tanh
+    pi = torch.tanh(pre)
     q = agent.critic.q1(b.obs, pi)
     scale = 0.4 * q.abs().mean().detach()
-    loss_ref = -q.mean() + scale * (intervened * ((pi - executed) ** 2).sum(dim=1)).mean()
+    loss_ref = (
+        -q.mean()
+        + scale * (intervened * ((pi - executed) ** 2).sum(dim=1)).mean()
+        + 0.3 * (pre**2).mean()
+    )
     ref = torch.autograd.grad(loss_ref, list(agent.actor.parameters()))
-    grads, loss = actor_grads(agent.actor, agent.critic, b.obs, bc=(0.4, executed, intervened))
+    grads, loss = actor_grads(
+        agent.actor, agent.critic, b.obs, bc=(0.4, executed, intervened), preact=0.3
+    )
     torch.testing.assert_close(loss, loss_ref.detach())
     for g, r in zip(grads, ref, strict=True):
         torch.testing.assert_close(g, r)
-    # Where nothing was rewritten the term vanishes: plain TD3's gradient.
+    # Where nothing was rewritten and lambda is 0 the terms vanish: plain TD3's gradient.
     plain, _ = actor_grads(agent.actor, agent.critic, b.obs)
     none, _ = actor_grads(agent.actor, agent.critic, b.obs, bc=(0.4, executed, intervened * 0))
     for g, r in zip(none, plain, strict=True):
@@ -275,11 +283,16 @@ def test_sample_marks_the_transitions_the_chain_rewrote():
 
 
 @pytest.mark.slow  # compiling costs 15-35 s here; .ci/run runs it
-@pytest.mark.parametrize("bc", [0.0, 0.4])
-def test_compiled_update_equals_the_eager_update(bc):
+@pytest.mark.parametrize("bc, preact", [(0.0, 0.0), (0.4, 0.1)])
+def test_compiled_update_equals_the_eager_update(bc, preact):
     """td3.compile traces the same arithmetic: five updates agree with the eager path."""
     cfg = dataclasses.replace(
-        TD3Config(), hidden=(16, 16), policy_delay=2, tau=0.05, intervention_bc=bc
+        TD3Config(),
+        hidden=(16, 16),
+        policy_delay=2,
+        tau=0.05,
+        intervention_bc=bc,
+        actor_preact_penalty=preact,
     )
     compiled = TD3(5, 4, dataclasses.replace(cfg, compile=True), seed=5)
     eager = TD3(5, 4, cfg, seed=5)
@@ -316,3 +329,20 @@ def test_compile_without_a_compiler_says_what_to_set(monkeypatch):
     agent = TD3(5, 4, dataclasses.replace(TD3Config(), hidden=(7,), compile=True))
     with pytest.raises(ConfigError, match=r"td3.compile: .*set td3.compile: false"):
         agent.update(tiny_batch(1, n=32, obs=5, act=4))
+
+
+def test_exploration_noise_is_independent_or_ar1_with_the_configured_std():
+    from flightlab.td3 import ExplorationNoise
+
+    plain = ExplorationNoise(0.2, 0.0, (3, 4), np.random.default_rng(5))
+    np.testing.assert_array_equal(  # rho 0: the paper's per-step Gaussian, the same draws
+        plain.sample(), np.random.default_rng(5).normal(0.0, 0.2, (3, 4))
+    )
+    ou = ExplorationNoise(0.2, 0.9, (4000, 2), np.random.default_rng(6))
+    x = np.stack([ou.sample() for _ in range(60)])  # (step, env, action)
+    assert x.std() == pytest.approx(0.2, rel=0.02)  # stationary from the first step on
+    assert x[0].std() == pytest.approx(0.2, rel=0.03)
+    lag1 = np.mean(x[1:] * x[:-1]) / np.mean(x * x)
+    assert lag1 == pytest.approx(0.9, abs=0.01)
+    lag10 = np.mean(x[10:] * x[:-10]) / np.mean(x * x)
+    assert lag10 == pytest.approx(0.9**10, abs=0.02)
