@@ -514,6 +514,12 @@ class TD3Config:
     #: loss: keeps the tanh out of saturation, where its gradient vanishes (an actor whose v sits
     #: at its bound 0, tanh at -1, gets no gradient to move again). 0: plain TD3.
     actor_preact_penalty: float = spec(0.0, lo=0.0)
+    #: Weight of the same behaviour-cloning term on the expert's demonstration transitions
+    #: (TD3+BC on P_dem; not the paper's method): they are kept in the replay buffer for good,
+    #: and the actor is pulled toward the expert's action there, so TD3 improves on the expert
+    #: where its critic says so instead of unlearning it while the critic is still wrong.
+    #: Needs ``training.replay_demos``; see also ``training.pretrain_updates``. 0: plain TD3.
+    demo_bc: float = spec(0.0, lo=0.0)
     #: Compile the update with torch.compile (inductor; needs a C++ compiler): the same
     #: arithmetic, fused into a few kernels, after a one-off compile of tens of seconds per
     #: process (cached on disk). See bench/bench_td3.py for what it buys.
@@ -565,6 +571,24 @@ class Training:
     #: The same for the evaluation episodes (the same seeded draw for every actor evaluated).
     eval_start_noise_m: float = spec(0.1, lo=0.0)
     eval_start_heading_rad: float = spec(0.2, lo=0.0)
+    #: Start TD3 from the expert (not the paper's method, which starts from scratch): before the
+    #: first flight batch, this many behaviour-cloning steps fit the actor to the demonstrations'
+    #: actions (mini-batches of ``td3.batch_size``, mean squared error in the [-1, 1] action
+    #: space, Adam at ``pretrain_lr``), then as many critic-only TD3 updates on the replay buffer
+    #: (the demonstrations) evaluate that actor, so the first actor updates follow a critic that
+    #: has seen what the expert's actions are worth. 0: off. Needs ``replay_demos``; set
+    #: ``td3.learning_starts: 0`` with it, or the first batches fly random actions instead.
+    pretrain_updates: int = spec(0, lo=0)
+    #: Adam learning rate of the behaviour-cloning steps.
+    pretrain_lr: float = spec(1e-3, lo=0.0, lo_open=True)
+
+    def __post_init__(self) -> None:
+        if self.pretrain_updates and not self.replay_demos:
+            raise ConfigError(
+                "pretrain_updates",
+                "needs replay_demos: true (it learns from the demonstrations in the replay "
+                "buffer); set replay_demos: true or pretrain_updates: 0",
+            )
 
 
 @dataclass(frozen=True)
@@ -595,6 +619,12 @@ class Mission:
     def __post_init__(self) -> None:
         _check_geometry(self)
         _check_chain(self)
+        if self.td3.demo_bc > 0 and not self.training.replay_demos:
+            raise ConfigError(
+                "td3.demo_bc",
+                "needs training.replay_demos: true (the term acts on the demonstrations in the "
+                "replay buffer); set it, or demo_bc: 0",
+            )
         if self.sim.latency_s >= self.watchdog.stale_hold_s:
             raise ConfigError(
                 "sim.latency_s",

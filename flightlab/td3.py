@@ -42,10 +42,11 @@ class Batch(NamedTuple):
     reward: torch.Tensor
     next_obs: torch.Tensor
     terminated: torch.Tensor  # 1.0 where s' is terminal (no bootstrap); truncation is not
-    #: The executed action, and 1.0 where the chain changed the policy's proposal; filled only
-    #: when the actor's intervention term needs them (``td3.intervention_bc`` > 0).
+    #: The executed action, and each transition's weight in the actor's behaviour-cloning term
+    #: (``td3.intervention_bc`` where the chain changed the policy's proposal, plus
+    #: ``td3.demo_bc`` on the expert's demonstrations); filled only when that term is on.
     executed: torch.Tensor | None = None
-    intervened: torch.Tensor | None = None
+    bc_weight: torch.Tensor | None = None
 
 
 class ReplayBuffer:
@@ -75,6 +76,17 @@ class ReplayBuffer:
         self.terminated = self._rows[:, self._cols["terminated"].start]
         self.pos = 0
         self.full = False
+        #: Rows ``[0, protected)`` are kept for good: the ring wraps around after them.
+        self.protected = 0
+
+    def protect(self) -> None:
+        """Keep every row added so far for good (the expert's demonstrations, for
+        ``td3.demo_bc``): once full, the ring overwrites only the rows after them."""
+        if self.full or len(self) >= self.capacity:
+            raise ValueError(
+                f"{len(self)} rows to keep leave no room in a buffer of {self.capacity}"
+            )
+        self.protected = len(self)
 
     def __len__(self) -> int:
         return self.capacity if self.full else self.pos
@@ -97,28 +109,31 @@ class ReplayBuffer:
                 next_obs[k],
                 terminated[k],
             )
-            self.pos = (self.pos + 1) % self.capacity
-            self.full = self.full or self.pos == 0
+            self.pos += 1
+            if self.pos == self.capacity:
+                self.pos, self.full = self.protected, True
 
     def sample(
         self,
         n: int,
         rng: np.random.Generator,
         action: str = "executed",
-        interventions: bool = False,
+        bc: tuple[float, float] | None = None,
     ) -> Batch:
         """A uniform mini-batch; ``action``: which stored action fills ``Batch.action``
-        (``executed`` or ``proposed``); ``interventions``: also fill ``Batch.executed`` and
-        ``Batch.intervened`` (where executed and proposed differ by more than 1e-6)."""
+        (``executed`` or ``proposed``); ``bc = (beta_intervention, beta_demo)``: also fill
+        ``Batch.executed`` and ``Batch.bc_weight``, ``beta_intervention`` where executed and
+        proposed differ by more than 1e-6 plus ``beta_demo`` on the protected rows."""
         idx = rng.integers(0, len(self), n)
         rows = torch.from_numpy(np.take(self._rows, idx, axis=0))
         c = self._cols
         executed = rows[:, c["action"]]
         proposed = rows[:, c["proposed"]]
         extra: tuple = ()
-        if interventions:
-            changed = (executed - proposed).abs().amax(dim=1) > 1e-6
-            extra = (executed, changed.float())
+        if bc is not None:
+            changed = ((executed - proposed).abs().amax(dim=1) > 1e-6).float()
+            demo = torch.from_numpy(idx < self.protected).float()
+            extra = (executed, bc[0] * changed + bc[1] * demo)
         return Batch(
             rows[:, c["obs"]],
             executed if action == "executed" else proposed,
@@ -132,7 +147,7 @@ class ReplayBuffer:
         """Arrays (as tensors, loadable with ``weights_only=True``) and position."""
         n = len(self)
         out: dict = {k: torch.from_numpy(getattr(self, k)[:n].copy()) for k in self._FIELDS}
-        return out | {"pos": self.pos, "full": self.full}
+        return out | {"pos": self.pos, "full": self.full, "protected": self.protected}
 
     def load_state_dict(self, d: dict) -> None:
         """Restore from :meth:`state_dict`."""
@@ -146,6 +161,7 @@ class ReplayBuffer:
             v = d[key]
             getattr(self, key)[:n] = v.numpy() if isinstance(v, torch.Tensor) else v
         self.pos, self.full = int(d["pos"]), bool(d["full"])
+        self.protected = int(d.get("protected", 0))
 
 
 def mlp(sizes: list[int], out_act: nn.Module | None = None) -> nn.Sequential:
@@ -356,7 +372,8 @@ class TD3:
 
         - critic: sum over both critics of mean_b (Q_i(s, a) - y)^2, with y from :meth:`target`;
         - actor: -mean_b Q_1(s, pi(s)), gradients to the actor's weights only; with
-          ``td3.intervention_bc`` = beta > 0 plus the intervention term of :func:`actor_grads`.
+          with ``td3.intervention_bc`` or ``td3.demo_bc`` > 0 (``batch.bc_weight`` filled) plus
+          the behaviour-cloning term of :func:`actor_grads`.
         """
         cfg = self.cfg
         if self._step is not None:
@@ -385,8 +402,8 @@ class TD3:
             }
             if self.n_updates % cfg.policy_delay == 0:
                 bc = None
-                if cfg.intervention_bc > 0 and batch.intervened is not None:
-                    bc = (cfg.intervention_bc, batch.executed, batch.intervened)
+                if batch.bc_weight is not None:
+                    bc = (1.0, batch.executed, batch.bc_weight)
                 _, actor_loss = actor_grads(
                     self.actor,
                     self.critic,
@@ -407,7 +424,7 @@ class TD3:
         self.n_updates += 1
         with_actor = self.n_updates % cfg.policy_delay == 0
         critic_sizes = self.critic_opt.next_step_sizes()
-        bc = with_actor and cfg.intervention_bc > 0 and batch.intervened is not None
+        bc = with_actor and batch.bc_weight is not None
         per_critic, q1, actor_loss = self._step(
             batch.obs,
             batch.action,
@@ -418,7 +435,7 @@ class TD3:
             critic_sizes,
             self.actor_opt.next_step_sizes() if with_actor else critic_sizes,
             batch.executed if bc else None,
-            batch.intervened if bc else None,
+            batch.bc_weight if bc else None,
             with_actor,
         )
         metrics = {
@@ -441,7 +458,7 @@ class TD3:
         critic_sizes: torch.Tensor,
         actor_sizes: torch.Tensor,
         executed: torch.Tensor | None,
-        intervened: torch.Tensor | None,
+        bc_weight: torch.Tensor | None,
         with_actor: bool,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """One update on the flat buffers, in the eager update's order (what torch.compile
@@ -461,7 +478,7 @@ class TD3:
         if not with_actor:
             return per_critic, q[0].mean(), None
         a = _split(self._actor_flat, self._actor_shapes)
-        bc = None if intervened is None else (cfg.intervention_bc, executed, intervened)
+        bc = None if bc_weight is None else (1.0, executed, bc_weight)
         grads, actor_loss = _actor_grads(
             a[0::2],
             a[1::2],
@@ -476,6 +493,47 @@ class TD3:
         self._actor_target_flat.lerp_(self._actor_flat, cfg.tau)
         self._critic_target_flat.lerp_(self._critic_flat, cfg.tau)
         return per_critic, q[0].mean(), actor_loss
+
+    def pretrain_actor(
+        self,
+        obs: torch.Tensor,
+        actions: torch.Tensor,
+        steps: int,
+        lr: float,
+        generator: torch.Generator,
+    ) -> float:
+        """Behaviour cloning: ``steps`` Adam steps (rate ``lr``, a fresh optimiser) on
+        mean_b ||pi(s_b) - a_b||^2 over mini-batches of ``cfg.batch_size`` drawn from ``obs`` and
+        ``actions`` (in [-1, 1]); then the target actor is set equal to the actor. Returns the
+        last mini-batch's loss. The TD3 optimisers and counters are untouched."""
+        opt = torch.optim.Adam(self.actor.parameters(), lr=lr)
+        loss = torch.zeros(())
+        for _ in range(steps):
+            idx = torch.randint(0, len(obs), (self.cfg.batch_size,), generator=generator)
+            loss = ((self.actor(obs[idx]) - actions[idx]) ** 2).sum(dim=1).mean()
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+        with torch.no_grad():
+            self._actor_target_flat.copy_(self._actor_flat)
+        return float(loss.detach())
+
+    @torch.no_grad()
+    def critic_update(self, batch: Batch) -> dict[str, float]:
+        """A critic-only update (the eager arithmetic of :meth:`update`'s critic step) and a soft
+        update of the target critics; the actor, its target and ``n_updates`` are untouched
+        (the policy-evaluation warm-up of ``training.pretrain_updates``)."""
+        y = self.target(batch)
+        _, per_critic, q = critic_grads(
+            self.critic, batch.obs, batch.action, y, out=self._critic_grad_views
+        )
+        self.critic_opt.step(self._critic_grad)
+        self._critic_target_flat.lerp_(self._critic_flat, self.cfg.tau)
+        return {
+            "losses/qf1_loss": float(per_critic[0]),
+            "losses/qf2_loss": float(per_critic[1]),
+            "values/qf1": float(q[0].mean()),
+        }
 
     @torch.no_grad()
     def soft_update(self) -> None:
@@ -647,13 +705,14 @@ def actor_grads(
     its action input (the critic's own gradients are not formed), through the tanh
     (``1 - a^2``) and the actor's layers as in :func:`critic_grads`.
 
-    ``bc = (beta, executed, intervened)`` adds the intervention term
-    ``beta * mean_b|Q_1| * mean_b intervened_b * ||pi(s_b) - executed_b||^2`` (``mean|Q_1|``
-    held constant, as TD3+BC's normalisation, Fujimoto & Gu 2021): where the safety chain
-    rewrote the policy's proposal, the actor is pulled toward what was executed. An action the
-    chain always rewrites is never executed, so the critic's value of it is extrapolation; the
-    term keeps the proposals where the critic has data. Scaled by ``mean|Q|`` so ``beta`` is
-    free of the reward's scale.
+    ``bc = (beta, executed, weight)`` adds the behaviour-cloning term
+    ``beta * mean_b|Q_1| * mean_b weight_b * ||pi(s_b) - executed_b||^2`` (``mean|Q_1|``
+    held constant, as TD3+BC's normalisation, Fujimoto & Gu 2021). The update weighs with
+    ``td3.intervention_bc`` the transitions where the safety chain rewrote the policy's proposal
+    (the actor is pulled toward what was executed: an action the chain always rewrites is never
+    executed, so the critic's value of it is extrapolation) and with ``td3.demo_bc`` the
+    expert's demonstrations (TD3+BC on P_dem: the actor stays near the expert where the critic
+    is still learning). Scaled by ``mean|Q|`` so the weights are free of the reward's scale.
 
     ``preact`` = lambda > 0 adds ``lambda * mean(u^2)`` over the actor's pre-tanh outputs ``u``
     (``td3.actor_preact_penalty``), which keeps the tanh out of saturation.
@@ -697,11 +756,11 @@ def _actor_grads(
         dz = torch.ops.aten.threshold_backward(dz @ cws[k].t(), c_in[k], 0.0)
     d_action = dz @ cws[0][n_obs:].t()
     if bc is not None:
-        beta, executed, intervened = bc
+        beta, executed, weight = bc
         scale = beta * x.abs().mean()
         diff = action - executed
-        loss = loss + scale * (intervened * (diff * diff).sum(dim=1)).mean()
-        d_action = d_action + diff * (intervened * (2.0 / n_batch) * scale).unsqueeze(1)
+        loss = loss + scale * (weight * (diff * diff).sum(dim=1)).mean()
+        d_action = d_action + diff * (weight * (2.0 / n_batch) * scale).unsqueeze(1)
     dz = d_action * (1.0 - action * action)
     if preact > 0:
         loss = loss + preact * (pre * pre).mean()

@@ -37,7 +37,7 @@ import torch
 
 from drivers.sim import VecSim
 from flightlab.errors import ConfigError, DataError
-from flightlab.mission import CbfLayer, Mission, ShieldLayer
+from flightlab.mission import CbfLayer, Mission, ShieldLayer, TD3Config
 from flightlab.observation import obs_dim, observe
 from flightlab.reward import all_at_goal, outside_workspace, reward
 from flightlab.td3 import TD3, ExplorationNoise, ReplayBuffer, from_action, to_action
@@ -164,9 +164,37 @@ class Trainer:
             self.demo_transitions = add_transitions(
                 self.buffer, self.base, load_records(self.out_dir / "demos")
             )
+            if self.cfg.demo_bc > 0:
+                if self.demo_transitions >= self.buffer.capacity:
+                    raise ConfigError(
+                        "td3.buffer_size",
+                        f"must exceed the {self.demo_transitions} demonstration transitions "
+                        "that demo_bc keeps; raise it or record fewer demo_episodes",
+                    )
+                self.buffer.protect()
         if self.arm != "rl":
             cbf.save(cbf.fit_from_demos(self.base, demos), self.cbf_path)
             self.refits = 1
+        if t.pretrain_updates:
+            self._pretrain()
+
+    def _pretrain(self) -> None:
+        """``training.pretrain_updates``: clone the expert's actions, then evaluate the clone."""
+        n, steps = self.demo_transitions, self.tcfg.pretrain_updates
+        g = torch.Generator().manual_seed(self.seed)
+        obs = torch.from_numpy(self.buffer.obs[:n].copy())
+        act = torch.from_numpy(self.buffer.action[:n].copy())
+        bc_loss = self.agent.pretrain_actor(obs, act, steps, self.tcfg.pretrain_lr, g)
+        metrics: dict[str, float] = {}
+        for _ in range(steps):
+            metrics = self.agent.critic_update(
+                self.buffer.sample(self.cfg.batch_size, self.rng, self.cfg.learn_from)
+            )
+        self.progress(
+            f"[{self.arm} seed {self.seed}] pretrained on {n} demonstration transitions: "
+            f"{steps} cloning steps (loss {bc_loss:.4f}), {steps} critic updates "
+            f"(Q {metrics.get('values/qf1', float('nan')):.1f})"
+        )
 
     def _chains(self, cbf_path: Path | None = None) -> list:
         path = cbf_path or self.cbf_path
@@ -467,7 +495,7 @@ class Trainer:
                             self.cfg.batch_size,
                             self.rng,
                             self.cfg.learn_from,
-                            self.cfg.intervention_bc > 0,
+                            bc_weights(self.cfg),
                         )
                     )
             self.batches += 1
@@ -627,6 +655,13 @@ class LearnedPolicy:
         return to_action(a, self.low, self.high)
 
 
+def bc_weights(cfg: TD3Config) -> tuple[float, float] | None:
+    """``(intervention_bc, demo_bc)`` for :meth:`ReplayBuffer.sample`; None when both are 0."""
+    if cfg.intervention_bc > 0 or cfg.demo_bc > 0:
+        return (cfg.intervention_bc, cfg.demo_bc)
+    return None
+
+
 def add_transitions(buffer: ReplayBuffer, mission: Mission, rec: Any) -> int:
     """Add a recorded flight's transitions (executed actions; rewards and terminations recomputed
     from the mission, as in simulated training) to ``buffer``; returns how many."""
@@ -687,7 +722,7 @@ def train_from_runs(runs: list[Path], init: Path, out: Path, updates: int | None
                 mission.td3.batch_size,
                 trainer.rng,
                 mission.td3.learn_from,
-                mission.td3.intervention_bc > 0,
+                bc_weights(mission.td3),
             )
         )
     out.mkdir(parents=True, exist_ok=True)

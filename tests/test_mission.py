@@ -222,6 +222,19 @@ def test_config_error_carries_path():
     assert exc.value.path == "workspace.x"
 
 
+def test_pretraining_without_demonstrations_in_the_replay_is_rejected():
+    data = mission_data()
+    data["training"] = {"pretrain_updates": 100, "replay_demos": False}
+    with pytest.raises(ConfigError, match="needs replay_demos: true") as exc:
+        mission_from_data(data)
+    assert exc.value.path == "training.pretrain_updates"
+    data["training"] = {"replay_demos": False}
+    data["td3"] = {"demo_bc": 1.0}
+    with pytest.raises(ConfigError, match="needs training.replay_demos: true") as exc:
+        mission_from_data(data)
+    assert exc.value.path == "td3.demo_bc"
+
+
 def test_resolved_mission_is_frozen():
     m = load_mission(Path(ROOT / "missions/connectivity.yaml"))
     with pytest.raises(AttributeError):

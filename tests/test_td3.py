@@ -274,12 +274,32 @@ def test_sample_marks_the_transitions_the_chain_rewrote():
     proposed = executed.copy()
     proposed[1, 0] = 0.9  # the chain changed the second transition's proposal
     buf.add(np.zeros((3, 2)), executed, proposed, np.zeros(3), np.zeros((3, 2)), np.zeros(3))
-    b = buf.sample(64, np.random.default_rng(0), interventions=True)
+    b = buf.sample(64, np.random.default_rng(0), bc=(0.4, 0.0))
     changed = torch.isclose(b.executed[:, 0], torch.tensor(0.3))
     assert changed.any() and (~changed).any()
-    torch.testing.assert_close(b.intervened, changed.float())
+    torch.testing.assert_close(b.bc_weight, 0.4 * changed.float())
     torch.testing.assert_close(b.action, b.executed)  # Q learns the executed action
-    assert buf.sample(4, np.random.default_rng(0)).intervened is None  # not asked: not formed
+    assert buf.sample(4, np.random.default_rng(0)).bc_weight is None  # not asked: not formed
+
+
+def test_protected_rows_are_kept_and_weighted_as_demonstrations():
+    buf = ReplayBuffer(5, 1, 1)
+    z = np.zeros((2, 1))
+    buf.add(np.array([[1.0], [2.0]]), z, z, np.zeros(2), z, np.zeros(2))  # "demonstrations"
+    buf.protect()
+    for k in range(3, 10):  # seven more rows through a ring of three free rows
+        buf.add(np.array([[float(k)]]), z[:1], z[:1], np.zeros(1), z[:1], np.zeros(1))
+    assert len(buf) == 5 and buf.protected == 2
+    assert buf.obs[:, 0].tolist() == [1.0, 2.0, 9.0, 7.0, 8.0]  # 3-6 overwritten, 1-2 kept
+    b = buf.sample(200, np.random.default_rng(0), bc=(0.0, 2.5))
+    demo = b.obs[:, 0] <= 2.0
+    assert demo.any() and (~demo).any()
+    torch.testing.assert_close(b.bc_weight, 2.5 * demo.float())
+    other = ReplayBuffer(5, 1, 1)
+    other.load_state_dict(buf.state_dict())
+    assert other.protected == 2 and other.pos == buf.pos and other.full
+    with pytest.raises(ValueError, match="no room"):
+        buf.protect()
 
 
 @pytest.mark.slow  # compiling costs 15-35 s here; .ci/run runs it
@@ -298,7 +318,8 @@ def test_compiled_update_equals_the_eager_update(bc, preact):
     eager = TD3(5, 4, cfg, seed=5)
     for k in range(5):
         b = tiny_batch(10 + k, n=32, obs=5, act=4)
-        b = b._replace(executed=b.action.flip(0), intervened=(torch.arange(32) % 2).float())
+        b = b._replace(executed=b.action.flip(0), bc_weight=bc * (torch.arange(32) % 2).float())
+        b = b if bc else b._replace(executed=None, bc_weight=None)
         torch.manual_seed(k)
         m1 = compiled.update(b)
         torch.manual_seed(k)
@@ -346,3 +367,42 @@ def test_exploration_noise_is_independent_or_ar1_with_the_configured_std():
     assert lag1 == pytest.approx(0.9, abs=0.01)
     lag10 = np.mean(x[10:] * x[:-10]) / np.mean(x * x)
     assert lag10 == pytest.approx(0.9**10, abs=0.02)
+
+
+def test_behaviour_cloning_fits_the_demonstrated_actions_and_syncs_the_target():
+    cfg = dataclasses.replace(TD3Config(), hidden=(32, 32), batch_size=64)
+    agent = TD3(3, 2, cfg, seed=5)
+    g = torch.Generator().manual_seed(0)
+    obs = torch.randn(512, 3, generator=g)
+    actions = torch.tanh(obs[:, :2] * torch.tensor([1.5, -0.8]) + 0.2)  # a smooth "expert"
+    critic0, n0 = params(agent.critic), agent.n_updates
+
+    def mse():
+        with torch.no_grad():
+            return float(((agent.actor(obs) - actions) ** 2).sum(dim=1).mean())
+
+    before = mse()
+    agent.pretrain_actor(obs, actions, 600, 3e-3, torch.Generator().manual_seed(1))
+    assert mse() < 0.05 * before
+    assert all(torch.equal(a, b) for a, b in zip(params(agent.actor), params(agent.actor_target)))
+    # Only the actor learned: the critics and the TD3 counters are as they were.
+    assert all(torch.equal(a, b) for a, b in zip(critic0, params(agent.critic)))
+    assert agent.n_updates == n0 and agent.actor_opt.t == 0
+
+
+def test_critic_update_is_the_critic_step_of_update_and_a_soft_target_update():
+    cfg = dataclasses.replace(TD3Config(), hidden=(8,), policy_delay=1000, tau=0.1)
+    warm, plain = TD3(3, 2, cfg, seed=6), TD3(3, 2, cfg, seed=6)
+    target0, actor0 = params(warm.critic_target), params(warm.actor)
+    b = tiny_batch(3)
+    torch.manual_seed(9)
+    m_warm = warm.critic_update(b)
+    torch.manual_seed(9)  # the same smoothing noise
+    m_plain = plain.update(b)  # critic only: the actor waits 1000 updates
+    assert m_warm == m_plain
+    for a, b_ in zip(params(warm.critic), params(plain.critic)):
+        torch.testing.assert_close(a, b_)
+    for new_t, old_t, online in zip(params(warm.critic_target), target0, params(warm.critic)):
+        torch.testing.assert_close(new_t, 0.1 * online + 0.9 * old_t)
+    assert all(torch.equal(a, b_) for a, b_ in zip(actor0, params(warm.actor)))
+    assert warm.n_updates == 0 and plain.n_updates == 1

@@ -53,6 +53,30 @@ def test_smoke_training_run(arm, tmp_path):
         assert (tmp_path / "t" / "cbf.pt").is_file()
 
 
+def test_pretraining_clones_the_expert_before_the_first_batch(tmp_path):
+    m = make_mission(
+        "collision",
+        **{
+            **TINY,
+            "td3": {**TINY["td3"], "learning_starts": 0, "demo_bc": 1.0},
+            "training": {**TINY["training"], "pretrain_updates": 300},
+        },
+    )
+    t = Trainer(m, "cbf+shield", 0, tmp_path / "t")
+    untrained = t.agent.inference_actor()
+    t.run(episodes=0)  # demonstrations, the first fit, pretraining, evaluation; no batch
+    n = t.demo_transitions
+    obs, act = t.buffer.obs[:n], t.buffer.action[:n]
+
+    def err(actor):
+        return float(np.mean(np.sum((actor(obs) - act) ** 2, axis=1)))
+
+    assert n > 0 and err(t.agent.inference_actor()) < 0.5 * err(untrained)
+    # 300 critic updates evaluated the clone; TD3's own schedule has not started.
+    assert t.agent.critic_opt.t == 300 and t.agent.n_updates == 0 and t.agent.actor_opt.t == 0
+    assert t.buffer.protected == n  # demo_bc keeps the demonstrations for good
+
+
 def test_resume_continues_exactly(tmp_path):
     m = tiny_mission()
     full = Trainer(m, "rl", 3, tmp_path / "full").run(episodes=6)
