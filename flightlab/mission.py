@@ -573,8 +573,9 @@ class Training:
     eval_start_heading_rad: float = spec(0.2, lo=0.0)
     #: Start TD3 from the expert (not the paper's method, which starts from scratch): before the
     #: first flight batch, this many behaviour-cloning steps fit the actor to the demonstrations'
-    #: actions (mini-batches of ``td3.batch_size``, mean squared error in the [-1, 1] action
-    #: space, Adam at ``pretrain_lr``), then as many critic-only TD3 updates on the replay buffer
+    #: actions (mini-batches of ``td3.batch_size``, squared error summed over the action's
+    #: components in the [-1, 1] action space and averaged over the batch, Adam at
+    #: ``pretrain_lr``), then as many critic-only TD3 updates on the replay buffer
     #: (the demonstrations) evaluate that actor, so the first actor updates follow a critic that
     #: has seen what the expert's actions are worth. 0: off. Needs ``replay_demos``; set
     #: ``td3.learning_starts: 0`` with it, or the first batches fly random actions instead.

@@ -372,7 +372,7 @@ class TD3:
 
         - critic: sum over both critics of mean_b (Q_i(s, a) - y)^2, with y from :meth:`target`;
         - actor: -mean_b Q_1(s, pi(s)), gradients to the actor's weights only; with
-          with ``td3.intervention_bc`` or ``td3.demo_bc`` > 0 (``batch.bc_weight`` filled) plus
+          ``td3.intervention_bc`` or ``td3.demo_bc`` > 0 (``batch.bc_weight`` filled) plus
           the behaviour-cloning term of :func:`actor_grads`.
         """
         cfg = self.cfg

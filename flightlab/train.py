@@ -181,6 +181,8 @@ class Trainer:
     def _pretrain(self) -> None:
         """``training.pretrain_updates``: clone the expert's actions, then evaluate the clone."""
         n, steps = self.demo_transitions, self.tcfg.pretrain_updates
+        if n == 0:
+            raise DataError("training.pretrain_updates: the demonstrations hold no transitions")
         g = torch.Generator().manual_seed(self.seed)
         obs = torch.from_numpy(self.buffer.obs[:n].copy())
         act = torch.from_numpy(self.buffer.action[:n].copy())

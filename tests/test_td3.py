@@ -194,8 +194,11 @@ def test_hand_written_gradients_equal_autograd(hidden):
     torch.testing.assert_close(actor_forward(agent.actor, b.obs), agent.actor(b.obs).detach())
 
 
-def test_update_equals_a_plain_autograd_td3():
-    """Five updates of TD3.update against TD3 written with autograd and torch.optim.Adam."""
+@pytest.mark.parametrize("bc", [False, True])
+def test_update_equals_a_plain_autograd_td3(bc):
+    """Five updates of TD3.update against TD3 written with autograd and torch.optim.Adam; with
+    ``bc`` the batches carry per-transition weights of the behaviour-cloning term (what
+    td3.intervention_bc and td3.demo_bc fill)."""
     import copy
 
     cfg = dataclasses.replace(TD3Config(), hidden=(16, 16), policy_delay=2, tau=0.05)
@@ -206,6 +209,9 @@ def test_update_equals_a_plain_autograd_td3():
     c_opt = torch.optim.Adam(critic.parameters(), lr=cfg.critic_lr)
     for k in range(5):
         b = tiny_batch(10 + k, n=32, obs=5, act=4)
+        if bc:  # weights 0, 0.4 (rewritten), 2.0 (demonstration) and 2.4 (both)
+            w = torch.tensor([0.0, 0.4, 2.0, 2.4]).repeat(8)
+            b = b._replace(executed=b.action.flip(0), bc_weight=w)
         torch.manual_seed(k)
         agent.update(b)
         torch.manual_seed(k)
@@ -220,7 +226,13 @@ def test_update_equals_a_plain_autograd_td3():
         c_opt.step()
         if (k + 1) % 2 == 0:
             a_opt.zero_grad()
-            (-critic.q1(b.obs, actor(b.obs)).mean()).backward()
+            pi = actor(b.obs)
+            q = critic.q1(b.obs, pi)
+            loss = -q.mean()
+            if bc:
+                scale = q.abs().mean().detach()
+                loss = loss + scale * (b.bc_weight * ((pi - b.executed) ** 2).sum(dim=1)).mean()
+            loss.backward()
             a_opt.step()
             with torch.no_grad():
                 for net, tgt in ((actor, actor_t), (critic, critic_t)):
@@ -285,16 +297,18 @@ def test_sample_marks_the_transitions_the_chain_rewrote():
 def test_protected_rows_are_kept_and_weighted_as_demonstrations():
     buf = ReplayBuffer(5, 1, 1)
     z = np.zeros((2, 1))
-    buf.add(np.array([[1.0], [2.0]]), z, z, np.zeros(2), z, np.zeros(2))  # "demonstrations"
+    rewritten = np.array([[0.0], [0.5]])  # the chain changed the second demonstration's action
+    buf.add(np.array([[1.0], [2.0]]), z, rewritten, np.zeros(2), z, np.zeros(2))  # demonstrations
     buf.protect()
     for k in range(3, 10):  # seven more rows through a ring of three free rows
         buf.add(np.array([[float(k)]]), z[:1], z[:1], np.zeros(1), z[:1], np.zeros(1))
     assert len(buf) == 5 and buf.protected == 2
     assert buf.obs[:, 0].tolist() == [1.0, 2.0, 9.0, 7.0, 8.0]  # 3-6 overwritten, 1-2 kept
-    b = buf.sample(200, np.random.default_rng(0), bc=(0.0, 2.5))
+    b = buf.sample(200, np.random.default_rng(0), bc=(0.4, 2.5))
     demo = b.obs[:, 0] <= 2.0
-    assert demo.any() and (~demo).any()
-    torch.testing.assert_close(b.bc_weight, 2.5 * demo.float())
+    both = b.obs[:, 0] == 2.0  # a demonstration the chain rewrote: both weights
+    assert demo.any() and (~demo).any() and both.any()
+    torch.testing.assert_close(b.bc_weight, 2.5 * demo.float() + 0.4 * both.float())
     other = ReplayBuffer(5, 1, 1)
     other.load_state_dict(buf.state_dict())
     assert other.protected == 2 and other.pos == buf.pos and other.full

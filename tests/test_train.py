@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import signal
 import subprocess
@@ -53,6 +54,31 @@ def test_smoke_training_run(arm, tmp_path):
         assert (tmp_path / "t" / "cbf.pt").is_file()
 
 
+def full_demo_obs(m):
+    """The observations of the seed-3 demonstrations of ``m`` (recorded afresh)."""
+    import tempfile
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory() as d:
+        t = Trainer(
+            m.replace(training=dataclasses.replace(m.training, pretrain_updates=0)),
+            "rl",
+            3,
+            Path(d),
+        )
+        t._demonstrations()
+        return t.buffer.obs[: t.demo_transitions].copy()
+
+
+def test_bc_weights_order_and_off():
+    from flightlab.mission import TD3Config
+    from flightlab.train import bc_weights
+
+    assert bc_weights(TD3Config()) is None
+    assert bc_weights(TD3Config(intervention_bc=0.4, demo_bc=2.0)) == (0.4, 2.0)
+    assert bc_weights(TD3Config(demo_bc=2.0)) == (0.0, 2.0)
+
+
 def test_pretraining_clones_the_expert_before_the_first_batch(tmp_path):
     m = make_mission(
         "collision",
@@ -77,8 +103,14 @@ def test_pretraining_clones_the_expert_before_the_first_batch(tmp_path):
     assert t.buffer.protected == n  # demo_bc keeps the demonstrations for good
 
 
-def test_resume_continues_exactly(tmp_path):
+@pytest.mark.parametrize("from_expert", [False, True])
+def test_resume_continues_exactly(tmp_path, from_expert):
     m = tiny_mission()
+    if from_expert:  # the resumed run must not pretrain again, and keeps the protected rows
+        m = m.replace(
+            td3=dataclasses.replace(m.td3, demo_bc=1.0, buffer_size=120, learning_starts=0),
+            training=dataclasses.replace(m.training, pretrain_updates=50),
+        )
     full = Trainer(m, "rl", 3, tmp_path / "full").run(episodes=6)
     part = Trainer(m, "rl", 3, tmp_path / "part")
     part.run(episodes=6, stop_after_batches=1)  # as if killed after the first batch
@@ -86,6 +118,11 @@ def test_resume_continues_exactly(tmp_path):
     a = [e["return"] for e in full.episodes]
     b = [e["return"] for e in resumed.episodes]
     np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
+    if from_expert:
+        r = Trainer(m, "rl", 3, tmp_path / "part")
+        r.load()
+        assert r.buffer.full and r.buffer.protected == r.demo_transitions > 0
+        np.testing.assert_array_equal(r.buffer.obs[: r.demo_transitions], full_demo_obs(m))
 
 
 def test_kill_and_resume_through_the_cli(tmp_path):
