@@ -162,6 +162,8 @@ class ReplayBuffer:
             getattr(self, key)[:n] = v.numpy() if isinstance(v, torch.Tensor) else v
         self.pos, self.full = int(d["pos"]), bool(d["full"])
         self.protected = int(d.get("protected", 0))
+        if self.full and n < self.capacity:  # a larger buffer than the saved one: not full yet
+            self.pos, self.full = n, False
 
 
 def mlp(sizes: list[int], out_act: nn.Module | None = None) -> nn.Sequential:

@@ -259,6 +259,13 @@ class Trainer:
             raise DataError(f"{episodes_file}: missing; the run directory is incomplete")
         self.restore_learner(d, path)
         self.demo_transitions = int(d.get("demo_transitions", 0))
+        if (self.cfg.demo_bc > 0) != (self.buffer.protected > 0):
+            raise ConfigError(
+                "td3.demo_bc",
+                f"is {self.cfg.demo_bc}, but {path} was trained with it "
+                f"{'on' if self.buffer.protected else 'off'} (the demonstrations are kept in the "
+                "replay only when it is on from the start); resume with the run's own setting",
+            )
         self.best_actor = d.get("best_actor")
         self.best_score = tuple(d.get("best_score", (-1.0, -float("inf"))))  # type: ignore[assignment]
         if d.get("window_states") is not None:

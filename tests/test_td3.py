@@ -314,6 +314,10 @@ def test_protected_rows_are_kept_and_weighted_as_demonstrations():
     assert other.protected == 2 and other.pos == buf.pos and other.full
     with pytest.raises(ValueError, match="no room"):
         buf.protect()
+    bigger = ReplayBuffer(8, 1, 1)  # resumed with a larger td3.buffer_size
+    bigger.load_state_dict(buf.state_dict())
+    assert len(bigger) == 5 and not bigger.full and bigger.pos == 5
+    assert (bigger.sample(100, np.random.default_rng(0)).obs[:, 0] > 0).all()  # no empty rows
 
 
 @pytest.mark.slow  # compiling costs 15-35 s here; .ci/run runs it

@@ -14,6 +14,7 @@ import pytest
 import yaml
 
 from flightlab.cli import main
+from flightlab.errors import ConfigError
 from flightlab.train import Trainer
 from tests.conftest import ROOT, make_mission, mission_data
 
@@ -123,6 +124,9 @@ def test_resume_continues_exactly(tmp_path, from_expert):
         r.load()
         assert r.buffer.full and r.buffer.protected == r.demo_transitions > 0
         np.testing.assert_array_equal(r.buffer.obs[: r.demo_transitions], full_demo_obs(m))
+        off = m.replace(td3=dataclasses.replace(m.td3, demo_bc=0.0))
+        with pytest.raises(ConfigError, match="td3.demo_bc: is 0.0, but .* with it on"):
+            Trainer(off, "rl", 3, tmp_path / "part").run(episodes=8, resume=True)
 
 
 def test_kill_and_resume_through_the_cli(tmp_path):
