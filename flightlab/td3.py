@@ -405,7 +405,7 @@ class TD3:
             if self.n_updates % cfg.policy_delay == 0:
                 bc = None
                 if batch.bc_weight is not None:
-                    bc = (1.0, batch.executed, batch.bc_weight)
+                    bc = (batch.executed, batch.bc_weight)
                 _, actor_loss = actor_grads(
                     self.actor,
                     self.critic,
@@ -480,7 +480,7 @@ class TD3:
         if not with_actor:
             return per_critic, q[0].mean(), None
         a = _split(self._actor_flat, self._actor_shapes)
-        bc = None if bc_weight is None else (1.0, executed, bc_weight)
+        bc = None if bc_weight is None else (executed, bc_weight)
         grads, actor_loss = _actor_grads(
             a[0::2],
             a[1::2],
@@ -698,7 +698,7 @@ def actor_grads(
     critic: TwinCritic,
     obs: torch.Tensor,
     out: list[torch.Tensor] | None = None,
-    bc: tuple[float, torch.Tensor, torch.Tensor] | None = None,
+    bc: tuple[torch.Tensor, torch.Tensor] | None = None,
     preact: float = 0.0,
 ) -> tuple[tuple[torch.Tensor, ...], torch.Tensor]:
     """Gradients of ``-mean_b Q_1(s, pi(s))`` to the actor's parameters, by hand.
@@ -707,8 +707,8 @@ def actor_grads(
     its action input (the critic's own gradients are not formed), through the tanh
     (``1 - a^2``) and the actor's layers as in :func:`critic_grads`.
 
-    ``bc = (beta, executed, weight)`` adds the behaviour-cloning term
-    ``beta * mean_b|Q_1| * mean_b weight_b * ||pi(s_b) - executed_b||^2`` (``mean|Q_1|``
+    ``bc = (executed, weight)`` adds the behaviour-cloning term
+    ``mean_b|Q_1| * mean_b weight_b * ||pi(s_b) - executed_b||^2`` (``mean|Q_1|``
     held constant, as TD3+BC's normalisation, Fujimoto & Gu 2021). The update weighs with
     ``td3.intervention_bc`` the transitions where the safety chain rewrote the policy's proposal
     (the actor is pulled toward what was executed: an action the chain always rewrites is never
@@ -732,7 +732,7 @@ def _actor_grads(
     cbs: list[torch.Tensor],
     obs: torch.Tensor,
     out: list[torch.Tensor] | None = None,
-    bc: tuple[float, torch.Tensor, torch.Tensor] | None = None,
+    bc: tuple[torch.Tensor, torch.Tensor] | None = None,
     fused: bool = False,
     preact: float = 0.0,
 ) -> tuple[tuple[torch.Tensor, ...], torch.Tensor]:
@@ -758,8 +758,8 @@ def _actor_grads(
         dz = torch.ops.aten.threshold_backward(dz @ cws[k].t(), c_in[k], 0.0)
     d_action = dz @ cws[0][n_obs:].t()
     if bc is not None:
-        beta, executed, weight = bc
-        scale = beta * x.abs().mean()
+        executed, weight = bc
+        scale = x.abs().mean()
         diff = action - executed
         loss = loss + scale * (weight * (diff * diff).sum(dim=1)).mean()
         d_action = d_action + diff * (weight * (2.0 / n_batch) * scale).unsqueeze(1)

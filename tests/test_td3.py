@@ -268,14 +268,14 @@ def test_intervention_and_saturation_terms_gradients_equal_autograd():
     )
     ref = torch.autograd.grad(loss_ref, list(agent.actor.parameters()))
     grads, loss = actor_grads(
-        agent.actor, agent.critic, b.obs, bc=(0.4, executed, intervened), preact=0.3
+        agent.actor, agent.critic, b.obs, bc=(executed, 0.4 * intervened), preact=0.3
     )
     torch.testing.assert_close(loss, loss_ref.detach())
     for g, r in zip(grads, ref, strict=True):
         torch.testing.assert_close(g, r)
     # Where nothing was rewritten and lambda is 0 the terms vanish: plain TD3's gradient.
     plain, _ = actor_grads(agent.actor, agent.critic, b.obs)
-    none, _ = actor_grads(agent.actor, agent.critic, b.obs, bc=(0.4, executed, intervened * 0))
+    none, _ = actor_grads(agent.actor, agent.critic, b.obs, bc=(executed, intervened * 0))
     for g, r in zip(none, plain, strict=True):
         torch.testing.assert_close(g, r)
 
