@@ -390,18 +390,9 @@ class TD3:
                     f"torch.compile failed ({first[:200]}); it needs a working C++ compiler "
                     "(g++ on PATH, or CXX); set td3.compile: false to train without it",
                 ) from None
-        y = self.target(batch)
         with torch.no_grad():
-            _, per_critic, q = critic_grads(
-                self.critic, batch.obs, batch.action, y, out=self._critic_grad_views
-            )
-            self.critic_opt.step(self._critic_grad)
+            metrics = self._critic_step(batch)
             self.n_updates += 1
-            metrics = {
-                "losses/qf1_loss": float(per_critic[0]),
-                "losses/qf2_loss": float(per_critic[1]),
-                "values/qf1": float(q[0].mean()),
-            }
             if self.n_updates % cfg.policy_delay == 0:
                 bc = None
                 if batch.bc_weight is not None:
@@ -525,12 +516,18 @@ class TD3:
         """A critic-only update (the eager arithmetic of :meth:`update`'s critic step) and a soft
         update of the target critics; the actor, its target and ``n_updates`` are untouched
         (the policy-evaluation warm-up of ``training.pretrain_updates``)."""
+        metrics = self._critic_step(batch)
+        self._critic_target_flat.lerp_(self._critic_flat, self.cfg.tau)
+        return metrics
+
+    @torch.no_grad()
+    def _critic_step(self, batch: Batch) -> dict[str, float]:
+        """The critics' eager step: target, hand-written gradients, Adam; returns its metrics."""
         y = self.target(batch)
         _, per_critic, q = critic_grads(
             self.critic, batch.obs, batch.action, y, out=self._critic_grad_views
         )
         self.critic_opt.step(self._critic_grad)
-        self._critic_target_flat.lerp_(self._critic_flat, self.cfg.tau)
         return {
             "losses/qf1_loss": float(per_critic[0]),
             "losses/qf2_loss": float(per_critic[1]),
