@@ -113,10 +113,10 @@ def env_steps_per_s(mission, arm):
         from safety.learned import RuntimeWindow
 
         t.window = RuntimeWindow(mission.learned_cbf.window)
-        chains = t._chains()
+        chain = t._chain()
         t0 = time.perf_counter()
         steps0 = t.total_steps
-        t.fly_episodes(8, chains, explore=True)
+        t.fly_episodes(8, chain, explore=True)
         return (t.total_steps - steps0) / (time.perf_counter() - t0)
 
 

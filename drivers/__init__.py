@@ -7,6 +7,7 @@ Example::
 
     from drivers import create_plant
     plant = create_plant("sim", mission)
+    sims = create_vec_sim("sim", mission, n_envs=64)     # training's vectorised simulator
 """
 
 from __future__ import annotations
@@ -26,6 +27,11 @@ BACKENDS: dict[str, str] = {
 }
 
 
+#: Vectorised simulators for training, by name: "module:class", called as cls(mission, n_envs,
+#: seed=seed).
+VEC_BACKENDS: dict[str, str] = {"sim": "drivers.sim:VecSim"}
+
+
 def backend_names() -> list[str]:
     """Names of the registered backends."""
     return sorted(BACKENDS)
@@ -38,3 +44,13 @@ def create_plant(name: str, mission: Mission, clock: Clock | None = None, **opti
     module_name, _, attr = BACKENDS[name].partition(":")
     factory = getattr(importlib.import_module(module_name), attr)
     return factory.from_mission(mission, clock=clock, **options)
+
+
+def create_vec_sim(name: str, mission: Mission, n_envs: int, seed: int = 0) -> Any:
+    """A vectorised simulator ``name`` of ``n_envs`` environments of ``mission`` (for training;
+    :class:`flightlab.rollout.VecPhysics`)."""
+    if name not in VEC_BACKENDS:
+        known = ", ".join(VEC_BACKENDS)
+        raise ConfigError("--backend", f"no vectorised simulator {name!r}; known: {known}")
+    module_name, _, attr = VEC_BACKENDS[name].partition(":")
+    return getattr(importlib.import_module(module_name), attr)(mission, n_envs, seed=seed)

@@ -45,12 +45,13 @@ from flightlab.records import (
     TERMINAL_DEADLOCK,
     TERMINAL_GOAL,
     TERMINAL_NONE,
+    TERMINAL_OUTSIDE,
     TERMINAL_TRUNCATED,
     FlightRecorder,
 )
-from flightlab.reward import all_at_goal, goal_distances, reward
 from flightlab.signals import interrupt_reason
 from flightlab.summary import SummaryAccumulator
+from flightlab.task import GOAL, OUTSIDE, TRUNCATED, Task
 from flightlab.telemetry import EventFrame, FlightTelemetry, NullTelemetry, TickFrame
 from safety.layers import SafetyChain
 from safety.watchdog import Response, Watchdog, worst
@@ -73,9 +74,12 @@ StartsFn = Callable[[int], np.ndarray]
 #: Episode outcome of each terminal code.
 _EPISODE_OUTCOMES = {
     TERMINAL_GOAL: "goal",
+    TERMINAL_OUTSIDE: "outside",
     TERMINAL_DEADLOCK: "deadlock",
     TERMINAL_TRUNCATED: "truncated",
 }
+#: Terminal code of each of the task's reasons for ending an episode.
+_TASK_TERMINALS = {GOAL: TERMINAL_GOAL, OUTSIDE: TERMINAL_OUTSIDE, TRUNCATED: TERMINAL_TRUNCATED}
 
 
 class ControlLoop:
@@ -98,6 +102,7 @@ class ControlLoop:
         telemetry: FlightTelemetry | None = None,
     ) -> None:
         self.mission = mission
+        self.task = Task(mission)
         self.plant = plant
         self.policy = policy
         self.chain = chain
@@ -189,16 +194,17 @@ class ControlLoop:
                 t0 = self.clock.now()
                 if step > 0:
                     obs = plant.observe()
-                r = float(reward(m, obs.state, step)) if step > 0 else 0.0
+                task = self.task.outcome(obs.state, step)
+                r = float(task.reward) if step > 0 else 0.0
                 ret += r
                 blocked = self._watch_deadlock(obs.state, intent, changed)
                 terminal = TERMINAL_NONE
-                if bool(all_at_goal(m, obs.state)):
-                    terminal = TERMINAL_GOAL
+                if bool(task.terminated):
+                    terminal = _TASK_TERMINALS[task.reason.item()]
                 elif blocked:
                     terminal = TERMINAL_DEADLOCK
                     self._deadlock_event(obs.state, blocked)
-                elif step >= m.episodes.max_steps:
+                elif bool(task.truncated):
                     terminal = TERMINAL_TRUNCATED
                 if terminal != TERMINAL_NONE:
                     self._terminal_row(ep, step, obs, r, terminal)
@@ -282,7 +288,7 @@ class ControlLoop:
 
     def _deadlock_event(self, state: np.ndarray, blocked: tuple[int, ...]) -> None:
         w = self.mission.watchdog
-        dist = goal_distances(self.mission, state)[list(blocked)]
+        dist = self.task.goal_distances(state)[list(blocked)]
         names = ", ".join(self.mission.agents[i].name for i in blocked)
         self._event(
             "deadlock",

@@ -178,10 +178,16 @@ class Actions:
 
 @dataclass(frozen=True)
 class Episodes:
-    """How many episodes to fly and how long each may last."""
+    """How many episodes to fly, how long each may last, and whether leaving B ends one.
+
+    These are the task's termination rules (``flightlab/task.py``): the control loop, training,
+    the gymnasium environment and training from recorded flights all apply them.
+    """
 
     count: int = spec(1, lo=1, hi=1_000_000)
     max_steps: int = spec(300, lo=1, hi=10_000_000)
+    #: End an episode when an agent leaves the workspace B (after the -c_n reward).
+    terminate_outside: bool = True
 
 
 @dataclass(frozen=True)
@@ -620,8 +626,6 @@ class Training:
     refit_every: int = spec(5, lo=0)
     #: Window of training episodes over which the success rate is judged (90 % threshold).
     success_window: int = spec(20, lo=1)
-    #: End an episode when an agent leaves the workspace B (after the -c_n reward).
-    terminate_outside: bool = True
     #: Start-pose noise of the training episodes, m and rad (0: always the mission's starts).
     #: Evaluation flies the mission's own starts. A perturbed start is used only where every
     #: barrier of the arm's chain is non-negative, so no episode starts outside the safe set.

@@ -36,6 +36,8 @@ FORMAT_VERSION = 1
 TERMINAL_NONE, TERMINAL_GOAL, TERMINAL_TRUNCATED, TERMINAL_ABORTED = 0, 1, 2, 3
 #: An episode ended by the deadlock detector (``flightlab/deadlock.py``).
 TERMINAL_DEADLOCK = 4
+#: An episode ended because an agent left the workspace B (``episodes.terminate_outside``).
+TERMINAL_OUTSIDE = 5
 
 SCHEMA = """
 CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);

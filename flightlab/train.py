@@ -35,19 +35,19 @@ from typing import Any
 import numpy as np
 import torch
 
-from drivers.sim import VecSim
+from drivers import create_vec_sim
 from flightlab import signals
 from flightlab.errors import ConfigError, DataError
 from flightlab.learned_policy import CHECKPOINT_VERSION, load_training_checkpoint
 from flightlab.mission import CbfLayer, Mission, ShieldLayer, TD3Config
-from flightlab.observation import obs_dim, observe
 from flightlab.records import write_json_atomic
-from flightlab.reward import all_at_goal, outside_workspace, reward
-from flightlab.starts import sample_start, start_barriers
+from flightlab.rollout import BatchRollout, Step
+from flightlab.task import Task
 from flightlab.td3 import TD3, ExplorationNoise, ReplayBuffer, from_action, to_action
 from flightlab.telemetry import NullTrainingTelemetry, TrainingTelemetry
 from safety.chain import ARMS, build_chain, select_chain
-from safety.constraints import CONSTRAINT_TYPES, SafeZone
+from safety.constraints import CONSTRAINT_TYPES
+from safety.layers import SafetyChain
 from safety.learned import torch_save_atomic
 
 
@@ -96,12 +96,12 @@ class Trainer:
         self.progress = progress or (lambda line: None)
         self.cfg = mission.td3
         self.tcfg = mission.training
-        self.n_obs = obs_dim(mission)
+        self.task = Task(self.base)
+        self.n_obs = self.task.obs_dim
         self.n_act = 2 * mission.n_agents
         self.agent = TD3(self.n_obs, self.n_act, self.cfg, seed)
         self.buffer = ReplayBuffer(self.cfg.buffer_size, self.n_obs, self.n_act)
         self.rng = np.random.default_rng(seed)
-        self.zone = SafeZone(mission)
         self.episodes: list[dict[str, Any]] = []
         self.total_steps = 0
         self.batches = 0
@@ -175,10 +175,10 @@ class Trainer:
             f"(Q {metrics.get('values/qf1', float('nan')):.1f})"
         )
 
-    def _chains(self, cbf_path: Path | None = None) -> list:
+    def _chain(self, cbf_path: Path | None = None) -> SafetyChain:
+        """The arm's chain (one for every environment: its layers filter them batched)."""
         path = cbf_path or self.cbf_path
-        m = arm_mission(self.base, self.arm, path if self.arm != "rl" else None)
-        return [build_chain(m) for _ in range(self.tcfg.n_envs)]
+        return build_chain(arm_mission(self.base, self.arm, path if self.arm != "rl" else None))
 
     # -- checkpoints -----------------------------------------------------------------------------
     def save(self) -> None:
@@ -272,12 +272,13 @@ class Trainer:
     def fly_episodes(
         self,
         n: int,
-        chains: list,
+        chain: SafetyChain,
         explore: bool,
         record: bool = True,
         eval_rng: np.random.Generator | None = None,
     ) -> list[dict]:
-        """Fly ``n`` episodes, ``n_envs`` at a time; returns their metrics (and fills the buffer).
+        """Fly ``n`` episodes in ``training.n_envs`` environments at once (the chain batched);
+        returns their metrics in order (and fills the buffer when ``record``).
 
         Exploring episodes start from ``training.start_*`` noise; evaluation episodes (``explore``
         false) from ``training.eval_start_*`` noise drawn from ``eval_rng``."""
@@ -285,129 +286,62 @@ class Trainer:
         m = self.base
         low, high = m.actions.low, m.actions.high
         n_envs = min(self.tcfg.n_envs, n)
-        sim = VecSim(m, n_envs, seed=int(self.rng.integers(2**31)))
+        if explore:
+            starts = self._starts(n, chain, self.rng, t.start_noise_m, t.start_heading_rad)
+        else:
+            rng = eval_rng or np.random.default_rng(self.seed)
+            starts = self._starts(n, chain, rng, t.eval_start_noise_m, t.eval_start_heading_rad)
+        sim = create_vec_sim("sim", m, n_envs, seed=int(self.rng.integers(2**31)))
         actor = self.agent.inference_actor()
-        done_eps: list[dict] = []
+        noise = ExplorationNoise(
+            self.cfg.exploration_noise,
+            self.cfg.exploration_correlation,
+            (n_envs, self.n_act),
+            self.rng,
+        )
         states_log, actions_log = [], []
-        while len(done_eps) < n:
-            k = min(n_envs, n - len(done_eps))
-            if explore:
-                starts = self._starts(
-                    n_envs, chains, self.rng, t.start_noise_m, t.start_heading_rad
-                )
+
+        def act(obs: np.ndarray, envs: np.ndarray) -> np.ndarray:
+            if explore and self.total_steps < self.cfg.learning_starts:
+                a = self.rng.uniform(-1.0, 1.0, (len(envs), self.n_act))
             else:
-                starts = self._starts(
-                    n_envs,
-                    chains,
-                    eval_rng or np.random.default_rng(self.seed),
-                    t.eval_start_noise_m,
-                    t.eval_start_heading_rad,
-                )
-            sim.reset(starts)
-            for ch in chains[:k]:
-                ch.reset()
-            active = np.zeros(n_envs, bool)
-            active[:k] = True
-            stats = [self._new_stats() for _ in range(n_envs)]
-            step = 0
-            state = sim.state.copy()
-            noise = ExplorationNoise(
-                self.cfg.exploration_noise,
-                self.cfg.exploration_correlation,
-                (n_envs, self.n_act),
-                self.rng,
+                a = actor(obs)
+                if explore:
+                    a = a + noise.sample()[envs]
+                a = np.clip(a, -1.0, 1.0)
+            return to_action(a, low, high)
+
+        def on_step(s: Step) -> None:
+            self.buffer.add(
+                s.obs,
+                from_action(s.executed, low, high),
+                from_action(s.proposed, low, high),
+                s.reward,
+                s.next_obs,
+                s.terminated.astype(np.float32),
             )
-            while active.any():
-                obs = observe(m, state)
-                if explore and self.total_steps < self.cfg.learning_starts:
-                    a = self.rng.uniform(-1.0, 1.0, (n_envs, self.n_act))
-                else:
-                    a = actor(obs)
-                    if explore:
-                        a = a + noise.sample()
-                    a = np.clip(a, -1.0, 1.0)
-                proposed = to_action(a, low, high)
-                executed = np.zeros_like(proposed)
-                for e in np.flatnonzero(active):
-                    res = chains[e].apply(state[e], proposed[e])
-                    executed[e] = res.action
-                    for s in res.steps:
-                        if s.intervened:
-                            key = f"{s.name}:{s.reason}"
-                            stats[e]["interventions"][key] = (
-                                stats[e]["interventions"].get(key, 0) + 1
-                            )
-                next_state = sim.step(executed)
-                step += 1
-                r = reward(m, next_state, step)
-                goal = all_at_goal(m, next_state)
-                out = (
-                    outside_workspace(m, next_state)
-                    if self.tcfg.terminate_outside
-                    else np.zeros(n_envs, bool)
-                )
-                terminated = goal | out
-                truncated = step >= m.episodes.max_steps
-                viol = self.zone.violations(next_state)
-                idx = np.flatnonzero(active)
-                if record:
-                    self.buffer.add(
-                        obs[idx],
-                        from_action(executed[idx], low, high),
-                        from_action(proposed[idx], low, high),
-                        r[idx],
-                        observe(m, next_state)[idx],
-                        terminated[idx].astype(np.float32),
-                    )
-                    states_log.append(state[idx])
-                    actions_log.append(executed[idx])
-                    self.total_steps += len(idx)
-                for e in idx:
-                    st = stats[e]
-                    st["return"] += float(r[e])
-                    st["steps"] += 1
-                    for kind in CONSTRAINT_TYPES:
-                        st["violations"][kind] += int(viol[kind][e] > 0.0)
-                    if terminated[e] or truncated:
-                        st["success"] = bool(goal[e])
-                        d = np.linalg.norm(next_state[e, :, :2] - m.goals, axis=-1)
-                        st["final_goal_distance_m"] = [round(float(x), 3) for x in d]
-                        st["outcome"] = (
-                            "goal" if goal[e] else ("outside" if out[e] else "truncated")
-                        )
-                        done_eps.append(st)
-                        active[e] = False
-                state = next_state
+            states_log.append(s.state)
+            actions_log.append(s.executed)
+            self.total_steps += len(s.envs)
+
+        episodes = BatchRollout(self.task, sim, chain).run(starts, act, on_step if record else None)
         if record and states_log and self.window is not None:
             self.window.add(np.concatenate(states_log), np.concatenate(actions_log))
-        return done_eps[:n]
+        return episodes
 
     def _starts(
         self,
-        n_envs: int,
-        chains: list,
+        n: int,
+        chain: SafetyChain,
         rng: np.random.Generator,
         noise_m: float,
         heading_rad: float,
     ) -> np.ndarray:
-        """Episode starts ``(n_envs, N, 3)`` (:func:`flightlab.starts.sample_start`), inside the
-        analytic look-ahead barriers and every barrier of the arm's chain."""
-        learned = [layer.barrier for layer in chains[0].layers if hasattr(layer, "barrier")]
-        barriers = start_barriers(self.base, learned)
-        return np.stack(
-            [sample_start(self.base, rng, noise_m, heading_rad, barriers) for _ in range(n_envs)]
-        )
-
-    @staticmethod
-    def _new_stats() -> dict:
-        return {
-            "return": 0.0,
-            "steps": 0,
-            "success": False,
-            "outcome": "",
-            "violations": dict.fromkeys(CONSTRAINT_TYPES, 0),
-            "interventions": {},
-        }
+        """Episode starts ``(n, N, 3)`` (:meth:`flightlab.task.Task.start`), inside the analytic
+        look-ahead barriers and every barrier of the arm's chain."""
+        learned = [layer.barrier for layer in chain.layers if hasattr(layer, "barrier")]
+        barriers = self.task.start_barriers(learned)
+        return np.stack([self.task.start(rng, noise_m, heading_rad, barriers) for _ in range(n)])
 
     # -- the cycle -------------------------------------------------------------------------------
     def run(
@@ -440,13 +374,13 @@ class Trainer:
         self.window = RuntimeWindow(self.base.learned_cbf.window)
         if self.window_init is not None:
             self.window.add(*self.window_init)
-        chains = self._chains()
+        chain = self._chain()
         batches_here = 0
         while len(self.episodes) < episodes:
             t0 = time.perf_counter()
             n = min(self.tcfg.batch_episodes, episodes - len(self.episodes))
             steps_before = self.total_steps
-            batch = self.fly_episodes(n, chains, explore=True)
+            batch = self.fly_episodes(n, chain, explore=True)
             score = (
                 float(np.mean([e["success"] for e in batch])),
                 float(np.mean([e["return"] for e in batch])),
@@ -480,7 +414,7 @@ class Trainer:
                 and len(self.window)
             ):
                 self._refit(pending)
-                chains = self._chains(pending)
+                chain = self._chain(pending)
                 refit = True
             self.wall_s += time.perf_counter() - t0
             with signals.deferred():  # an interrupt ends the run between batches, not inside one
@@ -490,7 +424,7 @@ class Trainer:
                     # on disk: a kill in between resumes with the old CBF and refits again, once.
                     os.replace(pending, self.cbf_path)
             if refit:
-                chains = self._chains()
+                chain = self._chain()
                 self.telemetry.barrier(self.refits, self.cbf_path)
             self._report_progress(batch, metrics, refit)
             batches_here += 1
@@ -539,19 +473,19 @@ class Trainer:
 
     def finish(self) -> TrainResult:
         """Evaluate deterministically and write ``summary.json``."""
-        chains = self._chains()
+        chain = self._chain()
 
         # Both actors fly the same evaluation starts (one seeded draw each).
         def eval_rng() -> np.random.Generator:
             return np.random.default_rng([self.seed, 1])
 
         n_eval = self.tcfg.eval_episodes
-        evals = self.fly_episodes(n_eval, chains, False, record=False, eval_rng=eval_rng())
+        evals = self.fly_episodes(n_eval, chain, False, record=False, eval_rng=eval_rng())
         best_evals = evals
         if self.best_actor is not None:
             current = {k: v.clone() for k, v in self.agent.actor.state_dict().items()}
             self.agent.actor.load_state_dict(self.best_actor)
-            best_evals = self.fly_episodes(n_eval, chains, False, record=False, eval_rng=eval_rng())
+            best_evals = self.fly_episodes(n_eval, chain, False, record=False, eval_rng=eval_rng())
             self.agent.actor.load_state_dict(current)
         w = self.tcfg.success_window
         succ = np.array([e["success"] for e in self.episodes], float)
@@ -599,7 +533,8 @@ def bc_weights(cfg: TD3Config) -> tuple[float, float] | None:
 
 def add_transitions(buffer: ReplayBuffer, mission: Mission, rec: Any) -> int:
     """Add a recorded flight's transitions (executed actions; rewards and terminations recomputed
-    from the mission, as in simulated training) to ``buffer``; returns how many."""
+    by the mission's :class:`~flightlab.task.Task`, as in simulated training) to ``buffer``;
+    returns how many."""
     low, high = mission.actions.low, mission.actions.high
     a_rows = np.flatnonzero(
         (rec.episode[:-1] == rec.episode[1:]) & np.isfinite(rec.executed[:-1]).all(axis=(1, 2))
@@ -608,15 +543,15 @@ def add_transitions(buffer: ReplayBuffer, mission: Mission, rec: Any) -> int:
         return 0
     b_rows = a_rows + 1
     s, s2 = rec.state[a_rows], rec.state[b_rows]
-    r = reward(mission, s2, rec.step[b_rows])
-    term = all_at_goal(mission, s2) | outside_workspace(mission, s2)
+    task = Task(mission)
+    out = task.outcome(s2, rec.step[b_rows])
     buffer.add(
-        observe(mission, s),
+        task.observe(s),
         from_action(rec.executed[a_rows], low, high),
         from_action(np.nan_to_num(rec.proposed[a_rows]), low, high),
-        r,
-        observe(mission, s2),
-        term.astype(np.float32),
+        out.reward,
+        task.observe(s2),
+        out.terminated.astype(np.float32),
     )
     return len(a_rows)
 

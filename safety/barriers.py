@@ -60,6 +60,10 @@ class Barrier(Protocol):
         """``h`` ``(m,)`` and ``dh/dx`` ``(m, N, 3)`` at the joint state ``(N, 3)``."""
         ...
 
+    def evaluate_batch(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`evaluate` of E joint states ``(E, N, 3)``: ``(E, m)`` and ``(E, m, N, 3)``."""
+        ...
+
 
 class RowSelection(NamedTuple):
     """Some rows of :class:`LookaheadBarriers`, by what they constrain (index arrays).
@@ -201,6 +205,54 @@ class LookaheadBarriers:
         if not hs:
             return np.zeros(0), np.zeros((0, n, 3))
         return np.concatenate(hs), np.concatenate(jac)
+
+    def evaluate_batch(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`evaluate` of E joint states ``(E, N, 3)``, vectorised: values ``(E, m)`` and
+        Jacobians ``(E, m, N, 3)`` (tested against :meth:`evaluate`)."""
+        states = np.asarray(states, dtype=float)
+        n_envs, n = states.shape[0], self.n_agents
+        th = states[..., 2]
+        q = lookahead_points(states, self.l)  # (E, N, 2)
+        dq_dth = self.l * np.stack([-np.sin(th), np.cos(th)], axis=-1)
+        hs: list[np.ndarray] = []
+        jac: list[np.ndarray] = []
+
+        def grad_rows(dh_dq: np.ndarray, agents: np.ndarray) -> np.ndarray:
+            """Jacobian rows ``(E, r, N, 3)`` from dh/dp~ ``(E, r, 2)`` of one agent per row."""
+            out = np.zeros((n_envs, len(agents), n, 3))
+            r = np.arange(len(agents))
+            out[:, r, agents, :2] = dh_dq
+            out[:, r, agents, 2] = np.einsum("erk,erk->er", dh_dq, dq_dth[:, agents])
+            return out
+
+        if self._coll is not None or self._conn is not None:
+            diff = q[:, self._pi] - q[:, self._pj]
+            dist = np.linalg.norm(diff, axis=-1)
+            unit = diff / np.maximum(dist, 1e-12)[..., None]
+            for bound, sign in ((self._coll, 1.0), (self._conn, -1.0)):
+                if bound is None:
+                    continue
+                hs.append(sign * (dist - bound))
+                jac.append(grad_rows(sign * unit, self._pi) + grad_rows(-sign * unit, self._pj))
+        if len(self._keep):
+            agents = np.repeat(np.arange(n), len(self._keep))
+            obst = np.tile(np.arange(len(self._keep)), n)
+            diff = q[:, agents] - self._centres[obst]
+            dist = np.linalg.norm(diff, axis=-1)
+            hs.append(dist - self._keep[obst])
+            jac.append(grad_rows(diff / np.maximum(dist, 1e-12)[..., None], agents))
+        if self._walls is not None:
+            agents = np.repeat(np.arange(n), 4)
+            side = np.tile(np.arange(4), n)
+            axis = side // 2
+            sign = np.where(side % 2 == 0, 1.0, -1.0)
+            hs.append(sign * (q[:, agents, axis] - self._walls[side]))
+            g = np.zeros((len(agents), 2))
+            g[np.arange(len(agents)), axis] = sign
+            jac.append(grad_rows(np.broadcast_to(g, (n_envs,) + g.shape), agents))
+        if not hs:
+            return np.zeros((n_envs, 0)), np.zeros((n_envs, 0, n, 3))
+        return np.concatenate(hs, axis=1), np.concatenate(jac, axis=1)
 
     # -- sparse rows -------------------------------------------------------------------------
 

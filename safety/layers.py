@@ -5,11 +5,19 @@ proposed action ``(N, 2)`` and returns :class:`Filtered`: the action it lets thr
 code (``"pass"`` when it changed nothing) and details (numbers for the records). A failure inside a
 layer is reported as a reason code with a defined fallback action, never printed or raised.
 
+``filter_batch(states, actions)`` is the same layer over a batch of E environments, states
+``(E, N, 3)`` and actions ``(E, N, 2)``, returning :class:`BatchFiltered` (the actions and one
+reason per environment). It gives what ``filter`` gives each environment (exactly, or to the
+solver's tolerance for the CBF-QP; tested), in one vectorised pass: training steps its
+environments through it. The control loop, which records each layer's details, calls ``filter``.
+
 Example::
 
     chain = SafetyChain([Bounds(low, high)])
     result = chain.apply(obs.state, proposed)
     result.action, result.steps[0].reason
+    batch = chain.apply_batch(states, proposals)     # (E, N, 3), (E, N, 2)
+    batch.action, batch.reasons[0]                   # (E, N, 2); the first layer's (E,) reasons
 """
 
 from __future__ import annotations
@@ -37,6 +45,19 @@ class Filtered(NamedTuple):
         return self.reason != PASS
 
 
+class BatchFiltered(NamedTuple):
+    """What a layer let through for each of E environments: actions ``(E, N, 2)`` and reasons
+    ``(E,)`` (an object array of reason codes, ``"pass"`` where it changed nothing)."""
+
+    action: np.ndarray
+    reason: np.ndarray
+
+
+def passed(n_envs: int) -> np.ndarray:
+    """``(n_envs,)`` reasons, all ``"pass"``."""
+    return np.full(n_envs, PASS, dtype=object)
+
+
 class SafetyLayer(Protocol):
     """One layer of the chain."""
 
@@ -48,6 +69,11 @@ class SafetyLayer(Protocol):
 
     def filter(self, state: np.ndarray, action: np.ndarray) -> Filtered:
         """Filter the proposed ``action`` ``(N, 2)`` at ``state`` ``(N, 3)``."""
+        ...
+
+    def filter_batch(self, states: np.ndarray, actions: np.ndarray) -> BatchFiltered:
+        """Filter proposals ``(E, N, 2)`` at states ``(E, N, 3)``, environment by environment
+        as :meth:`filter` would."""
         ...
 
 
@@ -62,6 +88,10 @@ class Passthrough:
     def filter(self, state: np.ndarray, action: np.ndarray) -> Filtered:
         """Return ``action`` untouched."""
         return Filtered(action)
+
+    def filter_batch(self, states: np.ndarray, actions: np.ndarray) -> BatchFiltered:
+        """Return ``actions`` untouched."""
+        return BatchFiltered(actions, passed(len(actions)))
 
 
 class Bounds:
@@ -87,6 +117,16 @@ class Bounds:
             return Filtered(action)
         return Filtered(out, "clipped", {"moved": float(np.linalg.norm(out - action))})
 
+    def filter_batch(self, states: np.ndarray, actions: np.ndarray) -> BatchFiltered:
+        """:meth:`filter` for each environment, vectorised."""
+        finite = np.isfinite(actions)
+        a = np.where(finite, actions, 0.0)
+        out = np.clip(a, self.low, self.high)
+        reason = passed(len(actions))
+        reason[(out != actions).reshape(len(actions), -1).any(axis=1)] = "clipped"
+        reason[~finite.reshape(len(actions), -1).all(axis=1)] = "non_finite"
+        return BatchFiltered(out, reason)
+
 
 @dataclass(frozen=True)
 class LayerStep:
@@ -110,6 +150,20 @@ class ChainResult:
 
     action: np.ndarray
     steps: tuple[LayerStep, ...]
+
+
+@dataclass(frozen=True)
+class BatchChainResult:
+    """The chain's outcome for E environments: the final actions ``(E, N, 2)`` and each layer's
+    reasons ``(E,)``, in the chain's order (``names``)."""
+
+    action: np.ndarray
+    names: tuple[str, ...]
+    reasons: tuple[np.ndarray, ...]
+
+    def interventions(self, env: int) -> list[str]:
+        """``"layer:reason"`` of every layer that changed or flagged environment ``env``'s action."""
+        return [f"{n}:{r[env]}" for n, r in zip(self.names, self.reasons) if r[env] != PASS]
 
 
 class SafetyChain:
@@ -140,3 +194,14 @@ class SafetyChain:
             )
             a = out.action
         return ChainResult(a, tuple(steps))
+
+    def apply_batch(self, states: np.ndarray, actions: np.ndarray) -> BatchChainResult:
+        """Run proposals ``(E, N, 2)`` at states ``(E, N, 3)`` through every layer's
+        ``filter_batch``."""
+        a = np.asarray(actions, float)
+        reasons = []
+        for layer in self.layers:
+            out = layer.filter_batch(states, a)
+            reasons.append(out.reason)
+            a = out.action
+        return BatchChainResult(a, self.names, tuple(reasons))

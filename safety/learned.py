@@ -440,6 +440,25 @@ class LearnedBarriers:
         ha, dha = self.analytic.evaluate(state)
         return np.concatenate([h, ha]), np.concatenate([dh, dha])
 
+    def evaluate_batch(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`evaluate` of E joint states ``(E, N, 3)``: ``(E, m)`` and ``(E, m, N, 3)``."""
+        states = np.asarray(states, float)
+        h, g = self.model(pair_features(states, self.l))  # (E, P), (E, P, 2)
+        # dz/dx of pair (i, j): +dq_j/dx_j on agent j, -dq_i/dx_i on agent i (pair_jacobian).
+        th = states[..., 2]
+        dq = np.zeros(states.shape[:2] + (2, 3))  # (E, N, 2, 3): dq_a / dx_a
+        dq[..., 0, 0] = 1.0
+        dq[..., 1, 1] = 1.0
+        dq[..., 0, 2] = -self.l * np.sin(th)
+        dq[..., 1, 2] = self.l * np.cos(th)
+        n_envs, n = states.shape[:2]
+        dh = np.zeros((n_envs, len(self._pi), n, 3))
+        r = np.arange(len(self._pi))
+        dh[:, r, self._pj] = np.einsum("epk,epka->epa", g, dq[:, self._pj])
+        dh[:, r, self._pi] = -np.einsum("epk,epka->epa", g, dq[:, self._pi])
+        ha, dha = self.analytic.evaluate_batch(states)
+        return np.concatenate([h, ha], axis=1), np.concatenate([dh, dha], axis=1)
+
 
 # -- the validity report -------------------------------------------------------------------------
 

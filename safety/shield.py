@@ -20,6 +20,11 @@ for every candidate: neither can fail the check, and the shield leaves them out 
 k-d tree, ``safety/neighbours.py``). It accepts exactly the candidates the dense check accepts
 (tested).
 
+**Batches** (:meth:`PredictiveShield.filter_batch`): the proposals of E environments are rolled
+out together, then the candidates of every environment that needs them, ``(H, E', K, N, 3)`` in
+one evaluation. Environment ``e`` draws its candidates from its own stream, seeded
+``[seed, e]``, so each environment resamples as a shield of that seed would alone (tested).
+
 Example::
 
     shield = PredictiveShield(SafeZone(mission), low, high, mission.dt_s, horizon=10)
@@ -33,7 +38,7 @@ import numpy as np
 
 from flightlab import dynamics
 from safety.constraints import PairSubset, SafeZone
-from safety.layers import PASS, Filtered
+from safety.layers import PASS, BatchFiltered, Filtered, passed
 from safety.neighbours import pairs_beyond, pairs_within
 
 #: Margins may get worse by this much (m) before a candidate counts as unsafe (rounding).
@@ -54,7 +59,7 @@ class PredictiveShield:
         horizon: int = 10,
         noise_std: float = 0.3,
         max_tries: int = 64,
-        seed: int = 0,
+        seed: int | list[int] = 0,
         sparse: bool = True,
     ) -> None:
         if horizon < 1 or max_tries < 1:
@@ -69,6 +74,8 @@ class PredictiveShield:
         self.sigma = float(noise_std) * (self.high - self.low)
         self.seed = seed
         self._rng = np.random.default_rng(seed)
+        #: One random stream per environment of :meth:`filter_batch` (seeded ``[seed, e]``).
+        self._batch_rngs: list[np.random.Generator] = []
         self.sparse = bool(sparse)
         v_max = max(abs(self.low[0]), abs(self.high[0]))
         #: How far a pair's distance can change over the horizon, m (``2 v_max H dt``).
@@ -118,3 +125,36 @@ class PredictiveShield:
         stop = np.zeros_like(action)
         moved = float(np.linalg.norm(action))
         return Filtered(stop, "fallback_stop", {"tries": float(self.max_tries), "moved": moved})
+
+    def filter_batch(self, states: np.ndarray, actions: np.ndarray) -> BatchFiltered:
+        """:meth:`filter` for each of E environments, states ``(E, N, 3)`` and proposals
+        ``(E, N, 2)``; environment ``e`` resamples from its own stream (seeded ``[seed, e]``).
+
+        Every pair is checked (the sparse subset accepts the same candidates)."""
+        states = np.asarray(states, float)
+        actions = np.clip(np.asarray(actions, float), self.low, self.high)
+        n_envs = len(states)
+        while len(self._batch_rngs) < n_envs:
+            self._batch_rngs.append(
+                np.random.default_rng([*np.atleast_1d(self.seed), len(self._batch_rngs)])
+            )
+        reason = passed(n_envs)
+        floor = np.minimum(self.zone.flat_margins(states), 0.0) - MARGIN_TOL  # (E, M)
+        rolled = dynamics.rollout(states, actions, self.dt_s, self.horizon)  # (H, E, N, 3)
+        ok = np.all(self.zone.flat_margins(rolled) >= floor, axis=(0, 2))
+        bad = np.flatnonzero(~ok)
+        if not len(bad):
+            return BatchFiltered(actions, reason)
+        shape = (self.max_tries,) + actions.shape[1:]
+        noise = np.stack([self._batch_rngs[e].normal(0.0, 1.0, shape) for e in bad]) * self.sigma
+        candidates = np.clip(actions[bad, None] + noise, self.low, self.high)  # (F, K, N, 2)
+        rolled = dynamics.rollout(states[bad, None], candidates, self.dt_s, self.horizon)
+        safe = np.all(self.zone.flat_margins(rolled) >= floor[bad, None], axis=(0, 3))  # (F, K)
+        out = actions.copy()
+        found = safe.any(axis=1)
+        first = np.argmax(safe, axis=1)
+        out[bad[found]] = candidates[np.flatnonzero(found), first[found]]
+        out[bad[~found]] = 0.0
+        reason[bad[found]] = "resampled"
+        reason[bad[~found]] = "fallback_stop"
+        return BatchFiltered(out, reason)

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import safety.cbf as cbf_module
+import safety.qp as qp_module
 from drivers.sim import SimPlant
 from flightlab import dynamics
 from flightlab.mission import mission_from_data
@@ -146,9 +147,9 @@ def test_the_radius_is_tight():
 def test_sparse_filter_equals_dense_on_random_states(name, monkeypatch):
     """At tight solver tolerances the two filters agree to 1e-6 (same reason every time); a
     small mission (all rows within the spare rows) is forced to select its rows too."""
-    monkeypatch.setitem(cbf_module.OSQP_SETTINGS, "eps_abs", 1e-9)
-    monkeypatch.setitem(cbf_module.OSQP_SETTINGS, "eps_rel", 1e-9)
-    monkeypatch.setitem(cbf_module.OSQP_SETTINGS, "max_iter", 100_000)
+    monkeypatch.setitem(qp_module.OSQP_SETTINGS, "eps_abs", 1e-9)
+    monkeypatch.setitem(qp_module.OSQP_SETTINGS, "eps_rel", 1e-9)
+    monkeypatch.setitem(qp_module.OSQP_SETTINGS, "max_iter", 100_000)
     monkeypatch.setattr(cbf_module, "SPARE_ROWS", 0)
     m = mission_from_data(MISSIONS[name]())
     dense, sparse = filters(m)
@@ -168,9 +169,9 @@ def test_sparse_filter_equals_dense_on_random_states(name, monkeypatch):
 def test_sparse_filter_equals_dense_along_a_flight(monkeypatch):
     """The row list is kept over the ticks of a flight (rebuilt only when it must be): the two
     filters' actions agree every tick, to 1e-6 at tight solver tolerances."""
-    monkeypatch.setitem(cbf_module.OSQP_SETTINGS, "eps_abs", 1e-9)
-    monkeypatch.setitem(cbf_module.OSQP_SETTINGS, "eps_rel", 1e-9)
-    monkeypatch.setitem(cbf_module.OSQP_SETTINGS, "max_iter", 100_000)
+    monkeypatch.setitem(qp_module.OSQP_SETTINGS, "eps_abs", 1e-9)
+    monkeypatch.setitem(qp_module.OSQP_SETTINGS, "eps_rel", 1e-9)
+    monkeypatch.setitem(qp_module.OSQP_SETTINGS, "max_iter", 100_000)
     m = mission_from_data(ring_with_connectivity())
     dense, sparse = filters(m)
     policy = RandomPolicy(m)

@@ -243,19 +243,19 @@ def test_training_starts_are_perturbed_inside_every_barrier(tmp_path):
     t = Trainer(m, "cbf", 0, tmp_path / "t")
     t.out_dir.mkdir(parents=True)
     t._demonstrations()
-    chains = t._chains()
-    starts = t._starts(64, chains, t.rng, 0.3, 0.0)
+    chain = t._chain()
+    starts = t._starts(64, chain, t.rng, 0.3, 0.0)
     assert starts.shape == (64, m.n_agents, 3)
     moved = np.linalg.norm(starts[:, :, :2] - m.starts[:, :2], axis=-1)
     assert (moved > 1e-6).mean() > 0.5 and moved.max() < 2.0  # most are perturbed
     np.testing.assert_array_equal(starts[:, :, 2], np.broadcast_to(m.starts[:, 2], (64, 2)))
-    learned = chains[0].layers[0].barrier
+    learned = chain.layers[0].barrier
     for s in starts:
         assert LookaheadBarriers(m).evaluate(s)[0].min() >= 0.0
         assert learned.evaluate(s)[0].min() >= 0.0
     # Without noise, the mission's own starts.
     np.testing.assert_array_equal(
-        t._starts(3, chains, t.rng, 0.0, 0.0), np.broadcast_to(m.starts, (3, 2, 3))
+        t._starts(3, chain, t.rng, 0.0, 0.0), np.broadcast_to(m.starts, (3, 2, 3))
     )
 
 
