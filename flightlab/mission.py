@@ -562,7 +562,7 @@ class TD3Config:
     utd: float = spec(1.0, lo=0.0, hi=64.0)
     #: Which action of a stored transition the critic learns Q of: ``executed`` (after the
     #: safety chain) or ``proposed`` (the policy's own output; the chain is then part of the
-    #: environment). See flightlab/td3.py.
+    #: environment). See flightlab/td3/buffer.py.
     learn_from: str = "executed"
     #: Weight beta of the actor's intervention term: on transitions where the safety chain
     #: changed the proposal, beta * mean|Q| * ||pi(s) - executed||^2 is added to the actor's loss

@@ -27,6 +27,6 @@ safety:
   chain:
     - {layer: cbf, barrier: analytic, lookahead_m: 0.05, alpha: linear, alpha_gain: 2.0}
     - {layer: shield, horizon: 10, noise_std: 0.3, max_tries: 64}
-# TD3 for 'flightlab train' (flightlab/td3.py): compile runs the update through torch.compile
+# TD3 for 'flightlab train' (flightlab/td3/): compile runs the update through torch.compile
 # (needs a C++ compiler; about 1.6x the updates per second after a compile of 5-30 s).
 td3: {compile: true}

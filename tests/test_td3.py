@@ -10,7 +10,15 @@ import torch
 
 from flightlab.mission import TD3Config
 from flightlab.reward import reward
-from flightlab.td3 import TD3, Batch, ReplayBuffer, TwinCritic, from_action, to_action
+from flightlab.td3 import (
+    TD3,
+    Batch,
+    ReferenceTD3,
+    ReplayBuffer,
+    TwinCritic,
+    from_action,
+    to_action,
+)
 from tests.conftest import make_mission
 
 
@@ -25,9 +33,14 @@ def tiny_batch(seed=0, n=8, obs=3, act=2, terminated=None):
     )
 
 
-def test_target_is_reward_plus_discounted_min_of_target_critics():
+#: The learner training uses and the plain autograd reference it is tested against.
+LEARNERS = pytest.mark.parametrize("learner", [TD3, ReferenceTD3])
+
+
+@LEARNERS
+def test_target_is_reward_plus_discounted_min_of_target_critics(learner):
     cfg = dataclasses.replace(TD3Config(), hidden=(8,), policy_noise=0.0, gamma=0.9)
-    agent = TD3(3, 2, cfg, seed=1)
+    agent = learner(3, 2, cfg, seed=1)
     b = tiny_batch(terminated=torch.tensor([0, 1, 0, 0, 1, 0, 0, 0], dtype=torch.float32))
     with torch.no_grad():
         a2 = agent.actor_target(b.next_obs)
@@ -38,11 +51,12 @@ def test_target_is_reward_plus_discounted_min_of_target_critics():
     torch.testing.assert_close(agent.target(b)[b.terminated == 1], b.reward[b.terminated == 1])
 
 
-def test_target_smoothing_noise_is_clipped():
+@LEARNERS
+def test_target_smoothing_noise_is_clipped(learner):
     cfg = dataclasses.replace(TD3Config(), hidden=(8,), policy_noise=100.0, noise_clip=0.0)
-    agent = TD3(3, 2, cfg, seed=2)
+    agent = learner(3, 2, cfg, seed=2)
     b = tiny_batch()
-    no_noise = TD3(3, 2, dataclasses.replace(cfg, policy_noise=0.0), seed=2)
+    no_noise = learner(3, 2, dataclasses.replace(cfg, policy_noise=0.0), seed=2)
     torch.testing.assert_close(agent.target(b), no_noise.target(b))  # clip 0: noise has no effect
 
 
@@ -50,9 +64,10 @@ def params(module):
     return [p.detach().clone() for p in module.parameters()]
 
 
-def test_delayed_policy_and_soft_target_updates():
+@LEARNERS
+def test_delayed_policy_and_soft_target_updates(learner):
     cfg = dataclasses.replace(TD3Config(), hidden=(8,), policy_delay=2, tau=0.1)
-    agent = TD3(3, 2, cfg, seed=3)
+    agent = learner(3, 2, cfg, seed=3)
     actor0, critic_t0, actor_t0 = (
         params(agent.actor),
         params(agent.critic_target),
@@ -151,7 +166,7 @@ def test_observation_layout_by_hand():
 
 
 def test_flat_adam_matches_torch_adam():
-    from flightlab.td3 import FlatAdam, flatten_parameters
+    from flightlab.td3.fast import FlatAdam, flatten_parameters
 
     torch.manual_seed(0)
     a = torch.nn.Linear(4, 3)
@@ -172,7 +187,7 @@ def test_flat_adam_matches_torch_adam():
 
 @pytest.mark.parametrize("hidden", [(8,), (16, 16), (8, 8, 8)])
 def test_hand_written_gradients_equal_autograd(hidden):
-    from flightlab.td3 import actor_forward, actor_grads, critic_grads
+    from flightlab.td3.gradients import actor_forward, actor_grads, critic_grads
 
     cfg = dataclasses.replace(TD3Config(), hidden=hidden)
     agent = TD3(5, 4, cfg, seed=4)
@@ -194,64 +209,41 @@ def test_hand_written_gradients_equal_autograd(hidden):
     torch.testing.assert_close(actor_forward(agent.actor, b.obs), agent.actor(b.obs).detach())
 
 
-@pytest.mark.parametrize("bc", [False, True])
-def test_update_equals_a_plain_autograd_td3(bc):
-    """Five updates of TD3.update against TD3 written with autograd and torch.optim.Adam; with
-    ``bc`` the batches carry per-transition weights of the behaviour-cloning term (what
-    td3.intervention_bc and td3.demo_bc fill)."""
-    import copy
-
-    cfg = dataclasses.replace(TD3Config(), hidden=(16, 16), policy_delay=2, tau=0.05)
-    agent = TD3(5, 4, cfg, seed=5)
-    actor, critic = copy.deepcopy(agent.actor), copy.deepcopy(agent.critic)
-    actor_t, critic_t = copy.deepcopy(agent.actor_target), copy.deepcopy(agent.critic_target)
-    a_opt = torch.optim.Adam(actor.parameters(), lr=cfg.actor_lr)
-    c_opt = torch.optim.Adam(critic.parameters(), lr=cfg.critic_lr)
-    for k in range(5):
+@pytest.mark.parametrize("bc, preact", [(False, 0.0), (True, 0.0), (True, 0.3)])
+def test_update_equals_the_reference_td3(bc, preact):
+    """Six updates and a critic-only update of TD3 (hand-written gradients, FlatAdam, flat
+    buffers) against ReferenceTD3 (autograd, torch.optim.Adam) from the same seed and batches:
+    the same parameters, targets and metrics. With ``bc`` the batches carry per-transition
+    weights of the behaviour-cloning term (what td3.intervention_bc and td3.demo_bc fill), with
+    ``preact`` the pre-tanh penalty (td3.actor_preact_penalty)."""
+    cfg = dataclasses.replace(
+        TD3Config(), hidden=(16, 16), policy_delay=2, tau=0.05, actor_preact_penalty=preact
+    )
+    fast, ref = TD3(5, 4, cfg, seed=5), ReferenceTD3(5, 4, cfg, seed=5)
+    for k in range(7):
         b = tiny_batch(10 + k, n=32, obs=5, act=4)
         if bc:  # weights 0, 0.4 (rewritten), 2.0 (demonstration) and 2.4 (both)
             w = torch.tensor([0.0, 0.4, 2.0, 2.4]).repeat(8)
             b = b._replace(executed=b.action.flip(0), bc_weight=w)
+        step = "critic_update" if k == 3 else "update"
+        torch.manual_seed(k)  # the same target smoothing noise
+        m_fast = getattr(fast, step)(b)
         torch.manual_seed(k)
-        agent.update(b)
-        torch.manual_seed(k)
-        with torch.no_grad():
-            noise = (torch.randn_like(b.action) * cfg.policy_noise).clamp(
-                -cfg.noise_clip, cfg.noise_clip
-            )
-            a2 = (actor_t(b.next_obs) + noise).clamp(-1, 1)
-            y = b.reward + cfg.gamma * (1 - b.terminated) * critic_t(b.next_obs, a2).min(0).values
-        c_opt.zero_grad()
-        ((critic(b.obs, b.action) - y) ** 2).mean(dim=1).sum().backward()
-        c_opt.step()
-        if (k + 1) % 2 == 0:
-            a_opt.zero_grad()
-            pi = actor(b.obs)
-            q = critic.q1(b.obs, pi)
-            loss = -q.mean()
-            if bc:
-                scale = q.abs().mean().detach()
-                loss = loss + scale * (b.bc_weight * ((pi - b.executed) ** 2).sum(dim=1)).mean()
-            loss.backward()
-            a_opt.step()
-            with torch.no_grad():
-                for net, tgt in ((actor, actor_t), (critic, critic_t)):
-                    for p, q in zip(net.parameters(), tgt.parameters()):
-                        q.mul_(1 - cfg.tau).add_(cfg.tau * p)
-    for mine, ref in (
-        (agent.actor, actor),
-        (agent.critic, critic),
-        (agent.actor_target, actor_t),
-        (agent.critic_target, critic_t),
-    ):
-        for p, q in zip(mine.parameters(), ref.parameters(), strict=True):
+        m_ref = getattr(ref, step)(b)
+        assert m_fast.keys() == m_ref.keys()
+        for key in m_fast:
+            assert m_fast[key] == pytest.approx(m_ref[key], rel=1e-4, abs=1e-6)
+    assert fast.n_updates == ref.n_updates == 6
+    for net in ("actor", "critic", "actor_target", "critic_target"):
+        mine, theirs = getattr(fast, net), getattr(ref, net)
+        for p, q in zip(mine.parameters(), theirs.parameters(), strict=True):
             torch.testing.assert_close(p, q, rtol=1e-4, atol=1e-6)
 
 
 def test_intervention_and_saturation_terms_gradients_equal_autograd():
     """The actor's intervention term (td3.intervention_bc) and pre-tanh penalty
     (td3.actor_preact_penalty) by hand against autograd."""
-    from flightlab.td3 import actor_grads
+    from flightlab.td3.gradients import actor_grads
 
     agent = TD3(5, 4, dataclasses.replace(TD3Config(), hidden=(16, 16)), seed=6)
     b = tiny_batch(8, n=16, obs=5, act=4)
@@ -371,7 +363,7 @@ def test_compile_without_a_compiler_says_what_to_set(monkeypatch):
 
 
 def test_exploration_noise_is_independent_or_ar1_with_the_configured_std():
-    from flightlab.td3 import ExplorationNoise
+    from flightlab.td3.actions import ExplorationNoise
 
     plain = ExplorationNoise(0.2, 0.0, (3, 4), np.random.default_rng(5))
     np.testing.assert_array_equal(  # rho 0: the paper's per-step Gaussian, the same draws
@@ -408,9 +400,10 @@ def test_behaviour_cloning_fits_the_demonstrated_actions_and_syncs_the_target():
     assert agent.n_updates == n0 and agent.actor_opt.t == 0
 
 
-def test_critic_update_is_the_critic_step_of_update_and_a_soft_target_update():
+@LEARNERS
+def test_critic_update_is_the_critic_step_of_update_and_a_soft_target_update(learner):
     cfg = dataclasses.replace(TD3Config(), hidden=(8,), policy_delay=1000, tau=0.1)
-    warm, plain = TD3(3, 2, cfg, seed=6), TD3(3, 2, cfg, seed=6)
+    warm, plain = learner(3, 2, cfg, seed=6), learner(3, 2, cfg, seed=6)
     target0, actor0 = params(warm.critic_target), params(warm.actor)
     b = tiny_batch(3)
     torch.manual_seed(9)

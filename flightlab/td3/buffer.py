@@ -1,0 +1,156 @@
+"""The replay buffer and its typed mini-batch.
+
+The buffer stores the action actually **executed** after the safety chain, and the policy's
+proposal beside it. By default (``td3.learn_from: executed``) the critic learns Q of the executed
+action: the transition (s, a, r, s') happened under it, so Q(s, a) is the plain environment's
+value, shared by every arm and valid for data recorded on real vehicles whatever chain flew them.
+The proposal is kept for diagnostics (how often and how far the chain overrides the policy) and
+as the alternative ``learn_from: proposed``, which treats the chain as part of the environment (Q
+of what the policy asked for; the actor's gradient is then taken where the critic has data, at
+the cost of a Q that holds only for that chain).
+
+Example::
+
+    buffer = ReplayBuffer(200_000, obs_dim, act_dim)
+    buffer.add(obs, executed, proposed, reward, next_obs, terminated)  # leading dim: envs
+    batch = buffer.sample(256, np.random.default_rng(0))             # a Batch of tensors
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+
+class Batch(NamedTuple):
+    """A mini-batch of transitions (torch tensors, float32)."""
+
+    obs: torch.Tensor
+    action: torch.Tensor  # executed, in [-1, 1]
+    reward: torch.Tensor
+    next_obs: torch.Tensor
+    terminated: torch.Tensor  # 1.0 where s' is terminal (no bootstrap); truncation is not
+    #: The executed action, and each transition's weight in the actor's behaviour-cloning term
+    #: (``td3.intervention_bc`` where the chain changed the policy's proposal, plus
+    #: ``td3.demo_bc`` on the expert's demonstrations); filled only when that term is on.
+    executed: torch.Tensor | None = None
+    bc_weight: torch.Tensor | None = None
+
+
+class ReplayBuffer:
+    """A ring buffer of transitions, numpy-backed.
+
+    All fields of a transition sit in one row of one array (``obs``, ``action`` ... are column
+    views of it), so a mini-batch is one gather of rows: sampling 256 of 100,000 transitions took
+    about 60 us as six gathers from six arrays, and about 15 us as one.
+    """
+
+    _FIELDS = ("obs", "next_obs", "action", "proposed", "reward", "terminated")
+
+    def __init__(self, capacity: int, obs_dim: int, act_dim: int) -> None:
+        self.capacity = int(capacity)
+        widths = (obs_dim, obs_dim, act_dim, act_dim, 1, 1)
+        self._rows = np.zeros((capacity, sum(widths)), np.float32)
+        self._cols: dict[str, slice] = {}
+        start = 0
+        for name, w in zip(self._FIELDS, widths):
+            self._cols[name] = slice(start, start + w)
+            start += w
+        self.obs = self._rows[:, self._cols["obs"]]
+        self.next_obs = self._rows[:, self._cols["next_obs"]]
+        self.action = self._rows[:, self._cols["action"]]
+        self.proposed = self._rows[:, self._cols["proposed"]]
+        self.reward = self._rows[:, self._cols["reward"].start]
+        self.terminated = self._rows[:, self._cols["terminated"].start]
+        self.pos = 0
+        self.full = False
+        #: Rows ``[0, protected)`` are kept for good: the ring wraps around after them.
+        self.protected = 0
+
+    def protect(self) -> None:
+        """Keep every row added so far for good (the expert's demonstrations, for
+        ``td3.demo_bc``): once full, the ring overwrites only the rows after them."""
+        if self.full or len(self) >= self.capacity:
+            raise ValueError(
+                f"{len(self)} rows to keep leave no room in a buffer of {self.capacity}"
+            )
+        self.protected = len(self)
+
+    def __len__(self) -> int:
+        return self.capacity if self.full else self.pos
+
+    def add(
+        self,
+        obs: np.ndarray,
+        action: np.ndarray,
+        proposed: np.ndarray,
+        reward: np.ndarray,
+        next_obs: np.ndarray,
+        terminated: np.ndarray,
+    ) -> None:
+        """Add a batch of transitions (leading dimension: environments)."""
+        for k in range(len(obs)):
+            i = self.pos
+            self.obs[i], self.action[i], self.proposed[i] = obs[k], action[k], proposed[k]
+            self.reward[i], self.next_obs[i], self.terminated[i] = (
+                reward[k],
+                next_obs[k],
+                terminated[k],
+            )
+            self.pos += 1
+            if self.pos == self.capacity:
+                self.pos, self.full = self.protected, True
+
+    def sample(
+        self,
+        n: int,
+        rng: np.random.Generator,
+        action: str = "executed",
+        bc: tuple[float, float] | None = None,
+    ) -> Batch:
+        """A uniform mini-batch; ``action``: which stored action fills ``Batch.action``
+        (``executed`` or ``proposed``); ``bc = (beta_intervention, beta_demo)``: also fill
+        ``Batch.executed`` and ``Batch.bc_weight``, ``beta_intervention`` where executed and
+        proposed differ by more than 1e-6 plus ``beta_demo`` on the protected rows."""
+        idx = rng.integers(0, len(self), n)
+        rows = torch.from_numpy(np.take(self._rows, idx, axis=0))
+        c = self._cols
+        executed = rows[:, c["action"]]
+        proposed = rows[:, c["proposed"]]
+        extra: tuple = ()
+        if bc is not None:
+            changed = ((executed - proposed).abs().amax(dim=1) > 1e-6).float()
+            demo = torch.from_numpy(idx < self.protected).float()
+            extra = (executed, bc[0] * changed + bc[1] * demo)
+        return Batch(
+            rows[:, c["obs"]],
+            executed if action == "executed" else proposed,
+            rows[:, c["reward"].start],
+            rows[:, c["next_obs"]],
+            rows[:, c["terminated"].start],
+            *extra,
+        )
+
+    def state_dict(self) -> dict:
+        """Arrays (as tensors, loadable with ``weights_only=True``) and position."""
+        n = len(self)
+        out: dict = {k: torch.from_numpy(getattr(self, k)[:n].copy()) for k in self._FIELDS}
+        return out | {"pos": self.pos, "full": self.full, "protected": self.protected}
+
+    def load_state_dict(self, d: dict) -> None:
+        """Restore from :meth:`state_dict`."""
+        n = len(d["obs"])
+        if n > self.capacity or tuple(d["obs"].shape[1:]) != self.obs.shape[1:]:
+            raise ValueError(
+                f"a buffer of {n} x {tuple(d['obs'].shape[1:])} does not fit "
+                f"{self.capacity} x {self.obs.shape[1:]}"
+            )
+        for key in self._FIELDS:
+            v = d[key]
+            getattr(self, key)[:n] = v.numpy() if isinstance(v, torch.Tensor) else v
+        self.pos, self.full = int(d["pos"]), bool(d["full"])
+        self.protected = int(d.get("protected", 0))
+        if self.full and n < self.capacity:  # a larger buffer than the saved one: not full yet
+            self.pos, self.full = n, False

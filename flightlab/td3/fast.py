@@ -1,0 +1,324 @@
+"""The learner training uses: :class:`TD3`, the reference's algorithm made fast.
+
+The same arithmetic as :class:`flightlab.td3.reference.ReferenceTD3` (tested equal to a
+tolerance, tests/test_td3.py), in three steps that each removed what dominated an update at
+these network sizes:
+
+- the gradients are written out by hand (:mod:`flightlab.td3.gradients`) instead of building
+  autograd's graph;
+- each network's parameters live in one flat buffer, so Adam (:class:`FlatAdam`) and the soft
+  target update are a few operations on it, and the gradients are written straight into flat
+  buffers too;
+- with ``td3.compile`` the whole update is traced from the flat buffers by ``torch.compile``,
+  which fuses its ~100 small operations into a few kernels.
+
+Example::
+
+    agent = TD3(obs_dim, act_dim, TD3Config(), seed=0)
+    metrics = agent.update(buffer.sample(256, rng))    # {"losses/qf1_loss": ..., ...}
+    actor = agent.inference_actor()                    # numpy, cheap per tick
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+from flightlab.errors import ConfigError
+from flightlab.mission import TD3Config
+from flightlab.td3.buffer import Batch
+from flightlab.td3.gradients import (
+    actor_forward,
+    actor_forward_from,
+    actor_grads,
+    actor_grads_from,
+    critic_forward_from,
+    critic_grads,
+    critic_grads_from,
+)
+from flightlab.td3.reference import ReferenceTD3
+
+
+def flatten_parameters(module: nn.Module) -> torch.Tensor:
+    """Move ``module``'s parameters into one contiguous buffer and return it.
+
+    Each parameter becomes a view of the buffer (same order as ``module.parameters()``), so an
+    optimiser step or a soft target update is one operation on the buffer instead of one per
+    parameter; ``state_dict``/``load_state_dict`` work as before.
+    """
+    params = list(module.parameters())
+    flat = torch.cat([p.detach().reshape(-1) for p in params])
+    offset = 0
+    for p in params:
+        n = p.numel()
+        p.data = flat[offset : offset + n].view_as(p)
+        offset += n
+    return flat
+
+
+def views_like(flat: torch.Tensor, params: list[torch.Tensor]) -> list[torch.Tensor]:
+    """Views of ``flat`` shaped like ``params``, in order (for gradients written in place)."""
+    out, offset = [], 0
+    for p in params:
+        out.append(flat[offset : offset + p.numel()].view_as(p))
+        offset += p.numel()
+    return out
+
+
+class FlatAdam:
+    """Adam (Kingma & Ba) over one flat parameter buffer (:func:`flatten_parameters`).
+
+    The same arithmetic as ``torch.optim.Adam`` (no weight decay, no amsgrad; tested equal) in
+    seven tensor operations per step, without its per-parameter Python machinery, which
+    dominated an update at these network sizes. The gradient is passed in as one flat tensor.
+    """
+
+    def __init__(
+        self,
+        params: torch.Tensor,
+        lr: float,
+        betas: tuple[float, float] = (0.9, 0.999),
+        eps: float = 1e-8,
+    ) -> None:
+        self.params = params
+        self.lr, (self.b1, self.b2), self.eps = lr, betas, eps
+        self.m = torch.zeros_like(params)
+        self.v = torch.zeros_like(params)
+        self._denom = torch.empty_like(params)
+        self.t = 0
+
+    @torch.no_grad()
+    def step(self, grad: torch.Tensor) -> None:
+        """Apply one Adam step with the flat gradient ``grad``."""
+        self.t += 1
+        self.m.lerp_(grad, 1.0 - self.b1)
+        self.v.mul_(self.b2).addcmul_(grad, grad, value=1.0 - self.b2)
+        bc1 = 1.0 - self.b1**self.t
+        bc2 = 1.0 - self.b2**self.t
+        torch.sqrt(self.v, out=self._denom).div_(math.sqrt(bc2)).add_(self.eps)
+        self.params.addcdiv_(self.m, self._denom, value=-self.lr / bc1)
+
+    def next_step_sizes(self) -> torch.Tensor:
+        """Count a step and return ``(lr / bc1, 1 / sqrt(bc2))`` for :meth:`functional_step`."""
+        self.t += 1
+        bc1 = 1.0 - self.b1**self.t
+        bc2 = 1.0 - self.b2**self.t
+        return torch.tensor((self.lr / bc1, 1.0 / math.sqrt(bc2)))
+
+    def functional_step(self, grad: torch.Tensor, step_sizes: torch.Tensor) -> None:
+        """:meth:`step` with the bias corrections passed as a tensor (traceable by
+        torch.compile without a recompile per step); ``step_sizes`` from
+        :meth:`next_step_sizes`."""
+        self.m.lerp_(grad, 1.0 - self.b1)
+        self.v.mul_(self.b2).addcmul_(grad, grad, value=1.0 - self.b2)
+        denom = self.v.sqrt() * step_sizes[1] + self.eps
+        self.params.sub_(self.m / denom * step_sizes[0])
+
+    def state_dict(self) -> dict:
+        """Moments and step count."""
+        return {"m": self.m.clone(), "v": self.v.clone(), "t": self.t}
+
+    def load_state_dict(self, d: dict) -> None:
+        """Restore from :meth:`state_dict`."""
+        with torch.no_grad():
+            for dst, src in ((self.m, d["m"]), (self.v, d["v"])):
+                if isinstance(src, (list, tuple)):  # written per parameter (older checkpoints)
+                    src = torch.cat([x.reshape(-1) for x in src])
+                dst.copy_(src)
+        self.t = int(d["t"])
+
+
+class TD3(ReferenceTD3):
+    """:class:`ReferenceTD3` with hand-written gradients over flat buffers, or compiled
+    (``td3.compile``): the same networks, initialisation, checkpoints and :meth:`update`."""
+
+    def __init__(self, obs_dim: int, act_dim: int, cfg: TD3Config, seed: int = 0) -> None:
+        super().__init__(obs_dim, act_dim, cfg, seed)
+        self._actor_flat = flatten_parameters(self.actor)
+        self._critic_flat = flatten_parameters(self.critic)
+        self._actor_target_flat = flatten_parameters(self.actor_target)
+        self._critic_target_flat = flatten_parameters(self.critic_target)
+        self._actor_grad = torch.zeros_like(self._actor_flat)
+        self._critic_grad = torch.zeros_like(self._critic_flat)
+        self._actor_grad_views = views_like(self._actor_grad, list(self.actor.parameters()))
+        self._critic_grad_views = views_like(self._critic_grad, list(self.critic.parameters()))
+        # In place of the reference's torch.optim.Adam, over the flat buffers.
+        self.actor_opt = FlatAdam(self._actor_flat, cfg.actor_lr)
+        self.critic_opt = FlatAdam(self._critic_flat, cfg.critic_lr)
+        self._actor_shapes = [p.shape for p in self.actor.parameters()]
+        self._critic_shapes = [p.shape for p in self.critic.parameters()]
+        self._step = None
+        if cfg.compile:
+            # The same arithmetic as the eager update (tested close), traced from the flat
+            # buffers so that inductor fuses the ~100 small operations into a few kernels; one
+            # graph per kind of update (critic only, critic and actor).
+            self._step = torch.compile(self._traced_update, fullgraph=True, dynamic=False)
+
+    def target(self, batch: Batch) -> torch.Tensor:
+        """:meth:`ReferenceTD3.target`, the target actor without module dispatch."""
+        cfg = self.cfg
+        with torch.no_grad():
+            noise = (torch.randn_like(batch.action) * cfg.policy_noise).clamp(
+                -cfg.noise_clip, cfg.noise_clip
+            )
+            next_action = (actor_forward(self.actor_target, batch.next_obs) + noise).clamp(
+                -1.0, 1.0
+            )
+            q_next = self.critic_target(batch.next_obs, next_action).min(dim=0).values
+            return batch.reward + cfg.gamma * (1.0 - batch.terminated) * q_next
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        """:meth:`ReferenceTD3.update`, with the exact derivatives of its two losses written out
+        layer by layer (:func:`~flightlab.td3.gradients.critic_grads`,
+        :func:`~flightlab.td3.gradients.actor_grads`), or through the compiled step."""
+        cfg = self.cfg
+        if self._step is not None:
+            try:
+                return self._compiled_update(batch)
+            except Exception as e:  # torch._dynamo is imported once compile is on
+                if not isinstance(e, torch._dynamo.exc.TorchDynamoException):
+                    raise
+                first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+                raise ConfigError(
+                    "td3.compile",
+                    f"torch.compile failed ({first[:200]}); it needs a working C++ compiler "
+                    "(g++ on PATH, or CXX); set td3.compile: false to train without it",
+                ) from None
+        with torch.no_grad():
+            metrics = self._critic_step(batch)
+            self.n_updates += 1
+            if self.n_updates % cfg.policy_delay == 0:
+                bc = None
+                if batch.bc_weight is not None:
+                    bc = (batch.executed, batch.bc_weight)
+                _, actor_loss = actor_grads(
+                    self.actor,
+                    self.critic,
+                    batch.obs,
+                    out=self._actor_grad_views,
+                    bc=bc,
+                    preact=cfg.actor_preact_penalty,
+                )
+                self.actor_opt.step(self._actor_grad)
+                self.soft_update()
+                metrics["losses/actor_loss"] = float(actor_loss)
+        return metrics
+
+    @torch.no_grad()
+    def _compiled_update(self, batch: Batch) -> dict[str, float]:
+        """:meth:`update` through the compiled step (``td3.compile``)."""
+        cfg = self.cfg
+        self.n_updates += 1
+        with_actor = self.n_updates % cfg.policy_delay == 0
+        critic_sizes = self.critic_opt.next_step_sizes()
+        bc = with_actor and batch.bc_weight is not None
+        per_critic, q1, actor_loss = self._step(
+            batch.obs,
+            batch.action,
+            batch.reward,
+            batch.next_obs,
+            batch.terminated,
+            torch.randn_like(batch.action),
+            critic_sizes,
+            self.actor_opt.next_step_sizes() if with_actor else critic_sizes,
+            batch.executed if bc else None,
+            batch.bc_weight if bc else None,
+            with_actor,
+        )
+        metrics = {
+            "losses/qf1_loss": float(per_critic[0]),
+            "losses/qf2_loss": float(per_critic[1]),
+            "values/qf1": float(q1),
+        }
+        if with_actor:
+            metrics["losses/actor_loss"] = float(actor_loss)
+        return metrics
+
+    def _traced_update(
+        self,
+        obs: torch.Tensor,
+        action: torch.Tensor,
+        reward: torch.Tensor,
+        next_obs: torch.Tensor,
+        terminated: torch.Tensor,
+        noise: torch.Tensor,
+        critic_sizes: torch.Tensor,
+        actor_sizes: torch.Tensor,
+        executed: torch.Tensor | None,
+        bc_weight: torch.Tensor | None,
+        with_actor: bool,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """One update on the flat buffers, in the eager update's order (what torch.compile
+        traces): target, critic gradients, the critics' Adam step; with ``with_actor`` then the
+        actor's gradients (through the updated critic), its Adam step and the soft updates."""
+        cfg = self.cfg
+        at = _split(self._actor_target_flat, self._actor_shapes)
+        noise = (noise * cfg.policy_noise).clamp(-cfg.noise_clip, cfg.noise_clip)
+        next_action = actor_forward_from(at[0::2], at[1::2], next_obs, fused=True) + noise
+        ct = _split(self._critic_target_flat, self._critic_shapes)
+        n = len(ct) // 2
+        q_next = critic_forward_from(ct[:n], ct[n:], next_obs, next_action.clamp(-1.0, 1.0), True)
+        y = reward + cfg.gamma * (1.0 - terminated) * q_next.min(dim=0).values
+        c = _split(self._critic_flat, self._critic_shapes)
+        grads, per_critic, q = critic_grads_from(c[:n], c[n:], obs, action, y, fused=True)
+        self.critic_opt.functional_step(torch.cat([g.reshape(-1) for g in grads]), critic_sizes)
+        if not with_actor:
+            return per_critic, q[0].mean(), None
+        a = _split(self._actor_flat, self._actor_shapes)
+        bc = None if bc_weight is None else (executed, bc_weight)
+        grads, actor_loss = actor_grads_from(
+            a[0::2],
+            a[1::2],
+            [w[0] for w in c[:n]],
+            [b[0] for b in c[n:]],
+            obs,
+            bc=bc,
+            fused=True,
+            preact=cfg.actor_preact_penalty,
+        )
+        self.actor_opt.functional_step(torch.cat([g.reshape(-1) for g in grads]), actor_sizes)
+        self._actor_target_flat.lerp_(self._actor_flat, cfg.tau)
+        self._critic_target_flat.lerp_(self._critic_flat, cfg.tau)
+        return per_critic, q[0].mean(), actor_loss
+
+    @torch.no_grad()
+    def critic_update(self, batch: Batch) -> dict[str, float]:
+        """A critic-only update (the eager arithmetic of :meth:`update`'s critic step) and a soft
+        update of the target critics; the actor, its target and ``n_updates`` are untouched
+        (the policy-evaluation warm-up of ``training.pretrain_updates``)."""
+        metrics = self._critic_step(batch)
+        self._critic_target_flat.lerp_(self._critic_flat, self.cfg.tau)
+        return metrics
+
+    @torch.no_grad()
+    def _critic_step(self, batch: Batch) -> dict[str, float]:
+        """The critics' eager step: target, hand-written gradients, Adam; returns its metrics."""
+        y = self.target(batch)
+        _, per_critic, q = critic_grads(
+            self.critic, batch.obs, batch.action, y, out=self._critic_grad_views
+        )
+        self.critic_opt.step(self._critic_grad)
+        return {
+            "losses/qf1_loss": float(per_critic[0]),
+            "losses/qf2_loss": float(per_critic[1]),
+            "values/qf1": float(q[0].mean()),
+        }
+
+    @torch.no_grad()
+    def soft_update(self) -> None:
+        """theta' <- tau theta + (1 - tau) theta' for the actor and the critics."""
+        tau = self.cfg.tau
+        self._actor_target_flat.lerp_(self._actor_flat, tau)
+        self._critic_target_flat.lerp_(self._critic_flat, tau)
+
+
+def _split(flat: torch.Tensor, shapes: list[torch.Size]) -> list[torch.Tensor]:
+    """Views of ``flat`` with ``shapes``, in order."""
+    out, offset = [], 0
+    for shape in shapes:
+        n = math.prod(shape)
+        out.append(flat[offset : offset + n].view(shape))
+        offset += n
+    return out
