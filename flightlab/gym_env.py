@@ -10,8 +10,9 @@ Optional extra (``pip install -e '.[gym]'``), so that users can bring other lear
 ``reset(seed=..., options={"start_noise_m": 0.1, "start_heading_rad": 0.3})`` starts from a
 perturbed start (seeded through the environment's ``np_random``). Observations follow
 ``flightlab/observation.py``; actions are the joint action in ``[-1, 1]^(2N)``
-(mapped to the mission's bounds); the reward is the paper's (``flightlab/reward.py``); an episode
-terminates when every agent is at its goal or one leaves B, and is truncated at ``max_steps``.
+(mapped to the mission's bounds); reward, termination (every agent at its goal, or one outside B
+with ``episodes.terminate_outside``) and truncation (``max_steps``) are the mission's
+:class:`~flightlab.task.Task`, the same as in the control loop and in training.
 ``info`` holds the executed action, the chain's reasons and the step's violations.
 """
 
@@ -22,11 +23,9 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from drivers.sim import VecSim
+from drivers import create_vec_sim
 from flightlab.mission import Mission
-from flightlab.observation import obs_dim, observe
-from flightlab.reward import all_at_goal, outside_workspace, reward
-from flightlab.starts import sample_start, start_barriers
+from flightlab.task import Task
 from flightlab.td3 import to_action
 from safety.chain import build_chain, select_chain
 from safety.constraints import SafeZone
@@ -39,14 +38,15 @@ class FlightlabEnv(gym.Env):
 
     def __init__(self, mission: Mission, chain: str | None = None) -> None:
         self.mission = select_chain(mission, chain) if chain else mission
-        n = obs_dim(self.mission)
+        self.task = Task(self.mission)
+        n = self.task.obs_dim
         # Offsets are divided by half the workspace diagonal: inside B every entry lies in [-2, 2].
         self.observation_space = gym.spaces.Box(-4.0, 4.0, (n,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (2 * mission.n_agents,), np.float32)
         self._chain = build_chain(self.mission)
         self._zone = SafeZone(self.mission)
-        self._sim = VecSim(self.mission, 1)
-        self._start_barriers = start_barriers(self.mission)
+        self._sim = create_vec_sim("sim", self.mission, 1)
+        self._start_barriers = self.task.start_barriers()
         self._steps = 0
 
     def reset(
@@ -79,12 +79,12 @@ class FlightlabEnv(gym.Env):
             heading = float(opts.get("start_heading_rad", 0.0))
             if not (noise >= 0.0 and heading >= 0.0):
                 raise ValueError("start_noise_m and start_heading_rad must be 0 or more")
-            start = sample_start(m, self.np_random, noise, heading, self._start_barriers)
-        self._sim = VecSim(m, 1, seed=int(self.np_random.integers(2**63)))
+            start = self.task.start(self.np_random, noise, heading, self._start_barriers)
+        self._sim = create_vec_sim("sim", m, 1, seed=int(self.np_random.integers(2**63)))
         state = self._sim.reset(start[None])
         self._chain.reset()
         self._steps = 0
-        return observe(m, state[0]), {"start": self._sim.state[0].copy()}
+        return self.task.observe(state[0]), {"start": self._sim.state[0].copy()}
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Filter, step, reward."""
@@ -94,12 +94,11 @@ class FlightlabEnv(gym.Env):
         result = self._chain.apply(state, proposed)
         nxt = self._sim.step(result.action[None])[0]
         self._steps += 1
-        r = float(reward(m, nxt, self._steps))
-        terminated = bool(all_at_goal(m, nxt) or outside_workspace(m, nxt))
-        truncated = self._steps >= m.episodes.max_steps
+        out = self.task.outcome(nxt, self._steps)
         info = {
             "executed": result.action,
             "reasons": {s.name: s.reason for s in result.steps},
             "violations": {k: float(v) for k, v in self._zone.violations(nxt).items()},
         }
-        return observe(m, nxt), r, terminated, truncated, info
+        terminated, truncated = bool(out.terminated), bool(out.truncated)
+        return self.task.observe(nxt), float(out.reward), terminated, truncated, info

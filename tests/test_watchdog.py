@@ -10,7 +10,7 @@ from flightlab.cli import main
 from flightlab.clock import ManualClock
 from flightlab.plant import Health, Observation, Phase
 from flightlab.policies import GoToGoal
-from flightlab.records import TERMINAL_ABORTED, load_records
+from flightlab.records import TERMINAL_ABORTED, TERMINAL_OUTSIDE, load_records
 from flightlab.runner import run_flight
 from safety.watchdog import Response, Watchdog
 from tests.conftest import ROOT, make_mission, mission_data
@@ -99,8 +99,23 @@ def test_stale_state_holds_then_lands(tmp_path):
 NO_CHAIN = {"chain": [{"layer": "bounds"}]}
 
 
-def test_geofence_lands(tmp_path):
+def test_leaving_the_workspace_ends_the_episode(tmp_path):
     m = make_mission(safety=NO_CHAIN)
+    result, rec, _ = fly(m, tmp_path, Straight(m))
+    assert result.outcome == "completed"
+    # Every episode ends as it leaves B (none is cut short by the geofence).
+    assert list(rec.terminal[rec.terminal != 0]) == [TERMINAL_OUTSIDE] * m.episodes.count
+    last = rec.state[-1]
+    ws = m.workspace
+    out = (last[:, 0] < ws.x[0]) | (last[:, 0] > ws.x[1]) | (last[:, 1] < ws.y[0])
+    assert (out | (last[:, 1] > ws.y[1])).any()
+    assert not kinds(rec, "land")
+
+
+def test_geofence_lands(tmp_path):
+    data = mission_data("connectivity")
+    data["episodes"]["terminate_outside"] = False  # fly on past B, into the geofence
+    m = make_mission(safety=NO_CHAIN, episodes=data["episodes"])
     result, rec, _ = fly(m, tmp_path, Straight(m))
     assert result.outcome == "aborted"
     assert set(kinds(rec, "land")) == {"geofence"}

@@ -90,16 +90,17 @@ class ReplayBuffer:
         next_obs: np.ndarray,
         terminated: np.ndarray,
     ) -> None:
-        """Add a batch of transitions (leading dimension: environments)."""
-        for k in range(len(obs)):
-            i = self.pos
-            self.obs[i], self.action[i], self.proposed[i] = obs[k], action[k], proposed[k]
-            self.reward[i], self.next_obs[i], self.terminated[i] = (
-                reward[k],
-                next_obs[k],
-                terminated[k],
-            )
-            self.pos += 1
+        """Add a batch of transitions (leading dimension: environments), in order."""
+        k = len(obs)
+        block = np.empty((k, self._rows.shape[1]), np.float32)
+        for name, value in zip(self._FIELDS, (obs, next_obs, action, proposed, reward, terminated)):
+            block[:, self._cols[name]] = np.asarray(value, np.float32).reshape(k, -1)
+        done = 0
+        while done < k:  # one copy per stretch of rows up to the end of the ring
+            n = min(k - done, self.capacity - self.pos)
+            self._rows[self.pos : self.pos + n] = block[done : done + n]
+            self.pos += n
+            done += n
             if self.pos == self.capacity:
                 self.pos, self.full = self.protected, True
 

@@ -1,0 +1,248 @@
+"""One mission, one MDP: the control loop, training's batched rollout, the gymnasium environment
+and training from recorded flights give identical transitions for the same seeded actions; the
+batched safety chain gives each environment what the single chain gives it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from drivers.sim import SimPlant, VecSim
+from flightlab.clock import ManualClock
+from flightlab.policies import GoToGoal
+from flightlab.records import load_records
+from flightlab.rollout import BatchRollout
+from flightlab.runner import run_flight
+from flightlab.task import GOAL, OUTSIDE, RUNNING, TRUNCATED, Task
+from flightlab.td3 import ReplayBuffer, from_action
+from flightlab.train import add_transitions
+from safety.chain import build_chain, select_chain
+from safety.shield import PredictiveShield
+from tests.conftest import make_mission
+
+
+class Replay:
+    """Proposes the given actions ``(T, N, 2)`` tick by tick, then stops."""
+
+    def __init__(self, actions):
+        self.actions, self.k = actions, 0
+
+    def reset(self, episode):
+        self.k = 0
+
+    def act(self, obs):
+        a = self.actions[min(self.k, len(self.actions) - 1)]
+        self.k += 1
+        return a
+
+
+def seeded_actions(m, kind, steps, seed=0):
+    """``(steps, N, 2)`` actions within the bounds: random, full speed ahead, or the expert's."""
+    rng = np.random.default_rng(seed)
+    low, high = m.actions.low, m.actions.high
+    if kind == "random":
+        return rng.uniform(low, high, (steps, m.n_agents, 2))
+    if kind == "straight":
+        return np.tile([high[0], 0.0], (steps, m.n_agents, 1))
+    plant = SimPlant.from_mission(m)
+    expert, out, x = GoToGoal(m), [], m.starts.copy()
+    plant.connect()
+    plant.arm()
+    plant.takeoff()
+    obs = plant.begin_episode(x)
+    for _ in range(steps):
+        out.append(expert.act(obs))
+        plant.command(out[-1])
+        obs = plant.observe()
+    return np.array(out)
+
+
+def loop_transitions(m, actions, tmp_path):
+    """(obs, executed, reward, next_obs, terminated, truncated) of the loop's one episode."""
+    clock = ManualClock()
+    plant = SimPlant.from_mission(m, clock=clock)
+    run_flight(m, plant, Replay(actions), tmp_path / "loop", clock=clock)
+    rec = load_records(tmp_path / "loop")
+    task = Task(m)
+    t = np.arange(len(rec.step) - 1)
+    final = rec.terminal[1:] != 0
+    return rec, {
+        "obs": task.observe(rec.state[t]),
+        "executed": rec.executed[t],
+        "reward": rec.reward[t + 1],
+        "next_obs": task.observe(rec.state[t + 1]),
+        "terminated": final & (rec.terminal[1:] != 2),
+        "truncated": rec.terminal[1:] == 2,
+    }
+
+
+def rollout_transitions(m, actions):
+    task = Task(m)
+    rows = []
+
+    def act(obs, envs):
+        return actions[np.minimum(len(rows), len(actions) - 1)][None].repeat(len(envs), 0)
+
+    def on_step(s):
+        rows.append(s)
+
+    stats = BatchRollout(task, VecSim(m, 1), build_chain(m)).run(m.starts[None], act, on_step)
+    cat = {
+        k: np.concatenate([getattr(s, k) for s in rows])
+        for k in ("obs", "executed", "reward", "next_obs", "terminated", "truncated")
+    }
+    return stats[0], cat
+
+
+def gym_transitions(m, actions):
+    pytest.importorskip("gymnasium")
+    from flightlab.gym_env import FlightlabEnv
+
+    env = FlightlabEnv(m)
+    obs, _ = env.reset(seed=0, options={"start": m.starts})
+    out = {k: [] for k in ("obs", "executed", "reward", "next_obs", "terminated", "truncated")}
+    for a in actions:
+        nxt, r, term, trunc, info = env.step(from_action(a, m.actions.low, m.actions.high))
+        for k, v in zip(out, (obs, info["executed"], r, nxt, term, trunc)):
+            out[k].append(v)
+        obs = nxt
+        if term or trunc:
+            break
+    return {k: np.array(v) for k, v in out.items()}
+
+
+def assert_same_transitions(a, b, label, atol=1e-9):
+    assert len(a["reward"]) == len(b["reward"]), label
+    for k in a:
+        np.testing.assert_allclose(
+            np.asarray(a[k], float), np.asarray(b[k], float), atol=atol, err_msg=f"{label}: {k}"
+        )
+
+
+@pytest.mark.parametrize(
+    ("kind", "ending"), [("random", TRUNCATED), ("straight", OUTSIDE), ("expert", GOAL)]
+)
+def test_every_path_gives_the_same_transitions(kind, ending, tmp_path):
+    m = select_chain(make_mission("connectivity"), "none")
+    m = m.replace(episodes=m.episodes.__class__(1, 60 if kind == "random" else 400))
+    actions = seeded_actions(m, kind, m.episodes.max_steps)
+    rec, loop = loop_transitions(m, actions, tmp_path)
+    stats, roll = rollout_transitions(m, actions)
+    assert stats["outcome"] == ending
+    assert (loop["terminated"][-1], loop["truncated"][-1]) == (
+        ending != TRUNCATED,
+        ending == TRUNCATED,
+    )
+    assert_same_transitions(loop, roll, "loop vs batched rollout")
+    assert_same_transitions(loop, gym_transitions(m, actions), "loop vs gymnasium")
+    buf = ReplayBuffer(1000, Task(m).obs_dim, 2 * m.n_agents)
+    n = add_transitions(buf, m, rec)
+    recorded = {
+        "obs": buf.obs[:n],
+        "executed": buf.action[:n],
+        "reward": buf.reward[:n],
+        "next_obs": buf.next_obs[:n],
+        "terminated": buf.terminated[:n],
+    }
+    mine = {k: v for k, v in loop.items() if k != "truncated"}
+    mine["executed"] = from_action(loop["executed"], m.actions.low, m.actions.high)
+    # The replay buffer stores float32.
+    assert_same_transitions(mine, recorded, "loop vs recorded flight", atol=1e-4)
+
+
+def test_the_task_ends_episodes_by_its_rules():
+    m = make_mission("connectivity")
+    task = Task(m)
+    goal = np.concatenate([m.goals, m.starts[:, 2:]], axis=1)
+    outside = m.starts.copy()
+    outside[0, 0] = m.workspace.x[1] + 0.1
+    states = np.stack([goal, outside, m.starts, m.starts])
+    out = task.outcome(states, np.array([5, 5, 5, m.episodes.max_steps]))
+    assert list(out.reason) == [GOAL, OUTSIDE, RUNNING, TRUNCATED]
+    assert list(out.terminated) == [True, True, False, False]
+    assert list(out.truncated) == [False, False, False, True]
+    assert out.reward[1] == -m.reward.c_n
+    stay = Task(m.replace(episodes=m.episodes.__class__(1, 300, terminate_outside=False)))
+    assert stay.outcome(outside, 5).reason.item() == RUNNING
+
+
+def near_constraints(m, n_envs, seed):
+    """States spread around the mission's starts, some close to their constraints."""
+    rng = np.random.default_rng(seed)
+    states = m.starts + np.zeros((n_envs, 1, 1))
+    states[..., :2] += rng.normal(0.0, 0.35, states[..., :2].shape)
+    states[..., 2] += rng.uniform(-np.pi, np.pi, states[..., 2].shape)
+    return states
+
+
+@pytest.mark.parametrize("name", ["collision", "connectivity", "obstacles"])
+def test_the_batched_chain_gives_each_environment_the_single_chain(name):
+    m = select_chain(make_mission(name), "cbf+shield")
+    cbf, shield = build_chain(m).layers
+    single_cbf = build_chain(m).layers[0]
+    rng = np.random.default_rng(1)
+    states = near_constraints(m, 48, 1)
+    h, _ = cbf.barrier.evaluate_batch(states)
+    states = states[h.min(axis=1) > -0.05]  # inside or at the edge of the safe set
+    proposals = rng.uniform(m.actions.low, m.actions.high, (len(states), m.n_agents, 2))
+    proposals[0, 0, 0] = np.nan
+    batch = cbf.filter_batch(states, proposals)
+    singles = [single_cbf.filter(s, a) for s, a in zip(states, proposals)]
+    assert list(batch.reason) == [s.reason for s in singles]
+    assert {"filtered", "pass"} <= set(batch.reason)
+    assert batch.reason[0] == "non_finite_input"
+    np.testing.assert_allclose(batch.action, [s.action for s in singles], atol=2e-3)
+    # The shield: environment e resamples as a shield seeded [seed, e] alone would.
+    out = shield.filter_batch(states, batch.action)
+    for e, (s, a) in enumerate(zip(states, batch.action)):
+        alone = PredictiveShield(
+            shield.zone,
+            shield.low,
+            shield.high,
+            shield.dt_s,
+            shield.horizon,
+            m.safety.chain[1].noise_std,
+            shield.max_tries,
+            [shield.seed, e],
+        )
+        res = alone.filter(s, a)
+        assert res.reason == out.reason[e]
+        np.testing.assert_array_equal(res.action, out.action[e])
+
+
+def learned_barrier(m, seed=0):
+    import torch
+
+    from safety.learned import BarrierNet, LearnedBarriers, NumpyBarrier
+
+    torch.manual_seed(seed)
+    return LearnedBarriers(m, NumpyBarrier(BarrierNet(2, (8, 8), 2.0)), 0.05)
+
+
+@pytest.mark.parametrize("name", ["connectivity", "obstacles"])
+def test_the_batched_barriers_equal_the_single_ones(name):
+    m = select_chain(make_mission(name), "cbf")
+    states = near_constraints(m, 16, 2)
+    for barrier in (build_chain(m).layers[0].barrier, learned_barrier(m)):
+        h, dh = barrier.evaluate_batch(states)
+        for e, s in enumerate(states):
+            h1, dh1 = barrier.evaluate(s)
+            np.testing.assert_allclose(h[e], h1, atol=1e-12)
+            np.testing.assert_allclose(dh[e], dh1, atol=1e-12)
+
+
+def test_the_batched_filter_on_a_learned_barrier_gives_the_single_filter():
+    from safety.cbf import CbfQpFilter
+
+    m = make_mission("connectivity")
+    low, high = m.actions.low, m.actions.high
+    args = (low, high, None, 100.0, 1.0, 0.05)
+    batched = CbfQpFilter(learned_barrier(m, 3), *args)
+    single = CbfQpFilter(learned_barrier(m, 3), *args)
+    states = near_constraints(m, 40, 4)
+    proposals = np.random.default_rng(5).uniform(low, high, (40, m.n_agents, 2))
+    out = batched.filter_batch(states, proposals)
+    singles = [single.filter(s, a) for s, a in zip(states, proposals)]
+    assert list(out.reason) == [s.reason for s in singles]
+    assert "filtered" in set(out.reason)
+    np.testing.assert_allclose(out.action, [s.action for s in singles], atol=2e-3)
