@@ -486,7 +486,7 @@ def cmd_cbf(args: argparse.Namespace) -> int:
 def cmd_train(args: argparse.Namespace) -> int:
     """Train TD3 with the safety chain (or from recorded runs)."""
     if args.from_runs:
-        from flightlab.train import train_from_runs
+        from flightlab.offline import train_from_runs
 
         if not args.init:
             raise ConfigError(

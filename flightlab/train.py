@@ -12,8 +12,8 @@ Arms (the paper's three): ``rl`` (no filter: the bounds layer only), ``cbf`` (th
 filter), ``cbf+shield`` (the learned CBF and the predictive shield). The learned CBF starts from
 ``training.demo_episodes`` expert demonstrations (P_dem) recorded at the start of the run.
 
-Between real flight batches the same learner trains from recorded flights alone:
-``flightlab train --from-runs RUN... --init CHECKPOINT``.
+Between real flight batches the same learner trains from recorded flights alone
+(``flightlab train --from-runs RUN... --init CHECKPOINT``; ``flightlab/offline.py``).
 
 Example::
 
@@ -45,6 +45,7 @@ from flightlab.rollout import BatchRollout, Step
 from flightlab.task import Task
 from flightlab.td3 import TD3, ExplorationNoise, ReplayBuffer, from_action, to_action
 from flightlab.telemetry import NullTrainingTelemetry, TrainingTelemetry
+from flightlab.transitions import add_transitions
 from safety.chain import ARMS, build_chain, select_chain
 from safety.constraints import CONSTRAINT_TYPES
 from safety.layers import SafetyChain
@@ -529,81 +530,3 @@ def bc_weights(cfg: TD3Config) -> tuple[float, float] | None:
     if cfg.intervention_bc > 0 or cfg.demo_bc > 0:
         return (cfg.intervention_bc, cfg.demo_bc)
     return None
-
-
-def add_transitions(buffer: ReplayBuffer, mission: Mission, rec: Any) -> int:
-    """Add a recorded flight's transitions (executed actions; rewards and terminations recomputed
-    by the mission's :class:`~flightlab.task.Task`, as in simulated training) to ``buffer``;
-    returns how many."""
-    low, high = mission.actions.low, mission.actions.high
-    a_rows = np.flatnonzero(
-        (rec.episode[:-1] == rec.episode[1:]) & np.isfinite(rec.executed[:-1]).all(axis=(1, 2))
-    )
-    if len(a_rows) == 0:
-        return 0
-    b_rows = a_rows + 1
-    s, s2 = rec.state[a_rows], rec.state[b_rows]
-    task = Task(mission)
-    out = task.outcome(s2, rec.step[b_rows])
-    buffer.add(
-        task.observe(s),
-        from_action(rec.executed[a_rows], low, high),
-        from_action(np.nan_to_num(rec.proposed[a_rows]), low, high),
-        out.reward,
-        task.observe(s2),
-        out.terminated.astype(np.float32),
-    )
-    return len(a_rows)
-
-
-def train_from_runs(runs: list[Path], init: Path, out: Path, updates: int | None = None) -> dict:
-    """Train from recorded flights alone (no simulator): what happens between real batches.
-
-    Loads the checkpoint ``init``, adds every recorded transition of ``runs`` (the executed
-    action; rewards and terminations recomputed from the mission) to its replay buffer, runs
-    ``updates`` gradient updates (default: ``td3.utd`` per new transition) and writes
-    ``out/checkpoint.pt``.
-    """
-    from flightlab.mission import mission_from_data
-    from flightlab.records import load_records
-
-    d = load_training_checkpoint(init)
-    if out.exists() and (out.resolve() == init.parent.resolve() or any(out.iterdir())):
-        raise ConfigError("--out", f"{out} is not empty (or holds --init); choose a new directory")
-    mission = mission_from_data(d["mission"], f"{init}:mission")
-    trainer = Trainer(mission, d["arm"], int(d["seed"]), out)
-    trainer.restore_learner(d, init)
-    added = 0
-    for run in runs:
-        rec = load_records(run)
-        if rec.state.shape[1] != mission.n_agents:
-            raise DataError(
-                f"{run}: {rec.state.shape[1]} agents, the checkpoint's mission has "
-                f"{mission.n_agents}"
-            )
-        added += add_transitions(trainer.buffer, mission, rec)
-    if added == 0:
-        raise DataError("the runs hold no transitions with executed actions")
-    torch.set_num_threads(1)
-    n = updates if updates is not None else max(1, int(mission.td3.utd * added))
-    for _ in range(n):
-        trainer.agent.update(
-            trainer.buffer.sample(
-                mission.td3.batch_size,
-                trainer.rng,
-                mission.td3.learn_from,
-                bc_weights(mission.td3),
-            )
-        )
-    out.mkdir(parents=True, exist_ok=True)
-    import shutil
-
-    for name in ("cbf.pt", "episodes.jsonl", "mission.json"):
-        if (init.parent / name).is_file():
-            shutil.copy2(init.parent / name, out / name)
-    if (out / "episodes.jsonl").is_file():
-        trainer.episodes = [
-            json.loads(x) for x in (out / "episodes.jsonl").read_text().splitlines()
-        ]
-    trainer.save()
-    return {"transitions": added, "updates": n, "checkpoint": str(out / "checkpoint.pt")}

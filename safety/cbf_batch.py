@@ -36,11 +36,18 @@ import numpy as np
 
 from flightlab import dynamics
 from safety.layers import BatchFiltered, passed
-from safety.qp import Qp
+from safety.qp import OSQP_SETTINGS, Qp
 
 #: A block's solution may break its rows by this much (scaled rate) before the environment is
 #: handed to the single filter (the tolerance at which that filter accepts an inaccurate solve).
 HOLD_TOL = 1e-3
+#: ADMM iterations of one block solve. Most environments' QPs settle in tens of iterations, a few
+#: take thousands; the block problem stops here, keeps the blocks that have settled (checked one
+#: by one against OSQP's own tolerances) and hands the others to the single filter, whose
+#: problem is small enough for its thousands of iterations to be cheap.
+BLOCK_MAX_ITER = 200
+#: OSQP's absolute and relative tolerance (``OSQP_SETTINGS``), for the per-block check.
+EPS = float(OSQP_SETTINGS["eps_abs"])
 
 
 def _rows_times(lg: np.ndarray, u: np.ndarray) -> np.ndarray:
@@ -73,6 +80,12 @@ class BatchCbf:
         #: Environments solved in the block problem, and those handed to the single filter.
         self.solved = 0
         self.handed_over = 0
+        #: ADMM iterations of the block solves, summed.
+        self.iterations = 0
+        # Each environment's last primal and dual iterate (scaled inputs; row and box duals):
+        # the block an environment takes changes from tick to tick, so its warm start is
+        # assembled from these before every solve.
+        self._wx = self._wy_rows = self._wy_box = np.zeros((0, 0))
 
     def _qp(self, k: int) -> tuple[Qp, int]:
         """A block problem with room for ``k`` environments (the next power of two, set up on
@@ -85,8 +98,52 @@ class BatchCbf:
             cols = (e * self.nu + self.cols).reshape(-1)
             zl = np.tile(lay.low / lay.scale, size)
             zh = np.tile(lay.high / lay.scale, size)
-            self._qps[size] = Qp(rows, cols, size * self.m, np.ones(size * self.nu), zl, zh, None)
+            self._qps[size] = Qp(
+                rows, cols, size * self.m, np.ones(size * self.nu), zl, zh, None, BLOCK_MAX_ITER
+            )
         return self._qps[size], size
+
+    def _warm_start(
+        self, qp: Qp, size: int, envs: np.ndarray, n_envs: int, z_ref: np.ndarray
+    ) -> None:
+        """Start the block solve from each environment's last iterate (the reference for an
+        environment seen for the first time)."""
+        if self._wx.shape[0] != n_envs:
+            self._wx = np.full((n_envs, self.nu), np.nan)
+            self._wy_rows = np.zeros((n_envs, self.m))
+            self._wy_box = np.zeros((n_envs, self.nu))
+        k = len(envs)
+        x = np.zeros((size, self.nu))
+        x[:k] = self._wx[envs]
+        fresh = np.isnan(x[:k, 0])
+        x[:k][fresh] = z_ref[fresh]
+        y_rows = np.zeros((size, self.m))
+        y_rows[:k] = self._wy_rows[envs]
+        y_box = np.zeros((size, self.nu))
+        y_box[:k] = self._wy_box[envs]
+        qp.solver.warm_start(x=x.reshape(-1), y=np.concatenate([y_rows.ravel(), y_box.ravel()]))
+
+    def _converged(self, res: Any, k: int, values: np.ndarray, z_ref: np.ndarray) -> np.ndarray:
+        """``(k,)``: the blocks whose own dual residual meets OSQP's tolerance (a block problem
+        stopped at its iteration cap may have settled most blocks and not the last few)."""
+        z = res.x[: k * self.nu].reshape(k, self.nu)
+        y_rows = res.y[: k * self.m].reshape(k, self.m)
+        size_m = len(res.y) - len(res.x)
+        y_box = res.y[size_m : size_m + k * self.nu].reshape(k, self.nu)
+        aty = np.zeros((k, self.nu))
+        np.add.at(aty, (slice(None), self.cols), values * y_rows[:, self.rows])
+        aty += y_box
+        r = np.abs(2.0 * z - 2.0 * z_ref + aty).max(axis=1)
+        scale = np.maximum.reduce(
+            [np.abs(2.0 * z).max(axis=1), np.abs(aty).max(axis=1), np.abs(2.0 * z_ref).max(axis=1)]
+        )
+        return r <= EPS + EPS * scale
+
+    def _keep_iterate(self, res: Any, k: int, envs: np.ndarray) -> None:
+        size_m = len(res.y) - len(res.x)  # the row duals come first, then the box duals
+        self._wx[envs] = res.x[: k * self.nu].reshape(k, self.nu)
+        self._wy_rows[envs] = res.y[: k * self.m].reshape(k, self.m)
+        self._wy_box[envs] = res.y[size_m : size_m + k * self.nu].reshape(k, self.nu)
 
     def circulation(
         self, states: np.ndarray, dh: np.ndarray, broken: np.ndarray, u: np.ndarray
@@ -148,12 +205,17 @@ class BatchCbf:
             z_ref[:k] = u_ref / lay.scale
             b_all = np.full((size, self.m), -np.inf)
             b_all[:k] = b[envs]
+            self._warm_start(qp, size, envs, n_envs, z_ref[:k])
             res = qp.solve(values.reshape(-1), (-2.0 * z_ref).reshape(-1), b_all.reshape(-1))
             lay.solves += k
-            if res.info.status_val in (1, 2):
+            self.iterations += res.info.iter
+            if res.info.status_val in (1, 2, -2):  # solved, inaccurate, or out of iterations
+                self._keep_iterate(res, k, envs)
                 u = res.x[: k * self.nu].reshape(k, self.nu) * lay.scale
                 u = np.clip(u, lay.low, lay.high)
                 holds = (_rows_times(lg[envs], u) >= b[envs] - HOLD_TOL).all(axis=1)
+                if res.info.status_val != 1:
+                    holds &= self._converged(res, k, values[:k], z_ref[:k])
                 out[envs[holds]] = u[holds]
                 reason[envs[holds]] = "filtered"
                 single[envs[~holds]] = True

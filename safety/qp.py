@@ -52,7 +52,9 @@ class Qp:
         low: np.ndarray,
         high: np.ndarray,
         slack_weight: float | None,
+        max_iter: int | None = None,
     ) -> None:
+        """``max_iter``: ADMM iterations before OSQP gives up (default: ``OSQP_SETTINGS``)."""
         nu = len(w)
         ns = m if slack_weight is not None else 0
         self.nu, self.m = nu, m
@@ -94,7 +96,7 @@ class Qp:
             A=sp.csc_matrix((self.ax.copy(), indices, indptr), shape=shape),
             l=self.l,
             u=self.u,
-            **OSQP_SETTINGS,
+            **{**OSQP_SETTINGS, **({} if max_iter is None else {"max_iter": max_iter})},
         )
 
     def reset_warm_start(self) -> None:

@@ -6,6 +6,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from drivers.sim import SimPlant
 from flightlab.clock import ManualClock
@@ -20,6 +21,18 @@ def test_loop_and_registry_import_no_backend():
     code = (
         "import sys, flightlab.loop, flightlab.runner, drivers; "
         "bad = [m for m in ('drivers.sim', 'cflib', 'zenoh', 'rerun', 'torch') if m in sys.modules]; "
+        "print(bad); sys.exit(1 if bad else 0)"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def test_trainer_and_gym_env_import_no_backend():
+    """They take their vectorised simulator from the registry (``drivers.create_vec_sim``)."""
+    pytest.importorskip("gymnasium")
+    code = (
+        "import sys, flightlab.train, flightlab.gym_env, flightlab.rollout, flightlab.task; "
+        "bad = [m for m in ('drivers.sim', 'cflib', 'zenoh', 'rerun') if m in sys.modules]; "
         "print(bad); sys.exit(1 if bad else 0)"
     )
     proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)

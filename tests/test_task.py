@@ -15,7 +15,7 @@ from flightlab.rollout import BatchRollout
 from flightlab.runner import run_flight
 from flightlab.task import GOAL, OUTSIDE, RUNNING, TRUNCATED, Task
 from flightlab.td3 import ReplayBuffer, from_action
-from flightlab.train import add_transitions
+from flightlab.transitions import add_transitions
 from safety.chain import build_chain, select_chain
 from safety.shield import PredictiveShield
 from tests.conftest import make_mission
