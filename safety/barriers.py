@@ -42,8 +42,7 @@ from typing import NamedTuple, Protocol
 import numpy as np
 
 from flightlab.mission import Mission
-from safety.constraints import pair_indices
-from safety.neighbours import pair_positions
+from safety.pairs import pair_indices, pair_positions
 
 
 class Barrier(Protocol):

@@ -26,7 +26,7 @@ from typing import NamedTuple
 import numpy as np
 
 from flightlab.mission import Mission
-from safety.neighbours import pair_indices  # noqa: F401 - used here and re-exported
+from safety.pairs import pair_indices  # noqa: F401 - used here and re-exported
 
 CONSTRAINT_TYPES: tuple[str, ...] = ("collision", "connectivity", "obstacle", "boundary")
 

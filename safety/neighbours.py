@@ -11,8 +11,8 @@ tree at these sizes; below, every pair's distance is cheaper (7 us at 2 agents, 
 against the tree's 15 and 20 us; measured in ``docs/safety-chain.md``).
 
 Pairs come as index arrays ``(i, j)`` with ``i < j``, sorted row-major, the order of
-:func:`pair_indices`, so :func:`pair_positions` gives each pair's place in
-the full list (the row of the dense barrier).
+:func:`safety.pairs.pair_indices`, so :func:`safety.pairs.pair_positions` gives each pair's place
+in the full list (the row of the dense barrier).
 
 Example::
 
@@ -23,25 +23,12 @@ Example::
 
 from __future__ import annotations
 
-import functools
 from collections.abc import Callable
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-
-@functools.lru_cache(maxsize=64)
-def pair_indices(n: int) -> tuple[np.ndarray, np.ndarray]:
-    """Index arrays ``(i, j)`` of all pairs ``i < j`` among ``n`` agents, in row-major order.
-
-    Cached per ``n`` (``np.triu_indices`` costs 80 us at 64 agents, and the summary and the
-    dense layers ask every tick); the arrays are read-only.
-    """
-    i, j = np.triu_indices(n, k=1)
-    i.flags.writeable = False
-    j.flags.writeable = False
-    return i, j
-
+from safety.pairs import pair_indices
 
 _EMPTY = np.zeros(0, dtype=np.intp)
 #: Fewer agents than this: every pair's distance instead of the k-d tree (the measured crossover).
@@ -99,12 +86,6 @@ def pairs_beyond(points: np.ndarray, radius_m: float) -> tuple[np.ndarray, np.nd
     once = (a < b) | (rho[b] < 0.5 * radius_m)
     a, b = a[once], b[once]
     return _sorted(np.minimum(a, b), np.maximum(a, b), n)
-
-
-def pair_positions(i: np.ndarray, j: np.ndarray, n: int) -> np.ndarray:
-    """The index of each pair ``(i, j)``, ``i < j``, among all pairs of ``n`` in row-major order."""
-    i = np.asarray(i, dtype=np.intp)
-    return i * (2 * n - i - 1) // 2 + (np.asarray(j, dtype=np.intp) - i - 1)
 
 
 def smallest_reaching(

@@ -14,7 +14,7 @@ from tests.conftest import ROOT
 PACKAGES = ("flightlab", "safety", "drivers")
 #: The cycles still to be taken apart: the mission hands itself to the barriers, which read it,
 #: while the mission's start check builds those barriers. Nothing may join this list.
-KNOWN = [{"flightlab.mission", "safety.barriers", "safety.constraints"}]
+KNOWN = [{"flightlab.mission", "safety.barriers"}]
 
 
 def module_name(path):

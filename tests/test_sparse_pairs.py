@@ -18,7 +18,8 @@ from safety.barriers import LookaheadBarriers, lookahead_points, sampled_data_ma
 from safety.cbf import CbfQpFilter, SparseCbfQpFilter, class_k
 from safety.chain import build_chain
 from safety.constraints import SafeZone, pair_indices
-from safety.neighbours import pair_positions, pairs_beyond, pairs_within, smallest_reaching
+from safety.neighbours import pairs_beyond, pairs_within, smallest_reaching
+from safety.pairs import pair_positions
 from safety.shield import PredictiveShield
 from tests.conftest import mission_data, ring_data
 
