@@ -79,8 +79,8 @@ def main() -> None:
             )
             model = res.fit.model_numpy()
     for m in (load_mission(ROOT / "missions/connectivity.yaml"), ring8()):
-        analytic = tick_times(m, LookaheadBarriers(m, 0.05))
-        learned = tick_times(m, LearnedBarriers(m, model, 0.05))
+        analytic = tick_times(m, LookaheadBarriers(m.zone, 0.05))
+        learned = tick_times(m, LearnedBarriers(m.zone, model, 0.05))
         print(
             f"[tick] N={m.n_agents}: analytic cbf p50 {np.median(analytic) * 1e6:6.1f} us "
             f"p99 {np.percentile(analytic, 99) * 1e6:7.1f} us (1.00x); learned cbf p50 "

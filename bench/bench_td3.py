@@ -110,7 +110,7 @@ def env_steps_per_s(mission, arm):
         t = Trainer(mission, arm, 0, Path(tmp))
         t.out_dir.mkdir(parents=True, exist_ok=True)
         t._demonstrations()
-        from safety.learned import RuntimeWindow
+        from safety.learned_aggregate import RuntimeWindow
 
         t.window = RuntimeWindow(mission.learned_cbf.window)
         chains = t._chains()

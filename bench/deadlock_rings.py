@@ -29,9 +29,10 @@ sys.path.insert(0, str(ROOT))
 
 from drivers.sim import SimPlant  # noqa: E402
 from flightlab.clock import ManualClock  # noqa: E402
-from flightlab.mission import CbfLayer, mission_from_data  # noqa: E402
+from flightlab.mission import mission_from_data  # noqa: E402
 from flightlab.policies import make_policy  # noqa: E402
 from flightlab.runner import run_flight  # noqa: E402
+from flightlab.settings.safety import CbfLayer  # noqa: E402
 from safety.chain import select_chain  # noqa: E402
 from tests.conftest import mission_data, ring_data  # noqa: E402
 

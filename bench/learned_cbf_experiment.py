@@ -22,13 +22,15 @@ from drivers.sim import SimPlant
 from flightlab import cbf
 from flightlab.clock import ManualClock
 from flightlab.demos import record_demos
-from flightlab.mission import CbfLayer, Episodes, ShieldLayer, load_mission
+from flightlab.mission import Episodes, load_mission
 from flightlab.plots import plot_barriers
 from flightlab.policies import make_policy
 from flightlab.records import load_records
 from flightlab.runner import run_flight
+from flightlab.settings.safety import CbfLayer, ShieldLayer
 from safety.chain import select_chain
-from safety.learned import RuntimeWindow, load_checkpoint
+from safety.learned_aggregate import RuntimeWindow
+from safety.learned_checkpoint import load_checkpoint
 
 ROOT = Path(__file__).resolve().parent.parent
 

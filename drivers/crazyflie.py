@@ -69,8 +69,9 @@ from cflib.crazyflie.log import LogConfig
 from flightlab import dynamics
 from flightlab.clock import Clock, MonotonicClock
 from flightlab.errors import ConfigError, PlantError
-from flightlab.mission import CrazyflieConfig, Mission
+from flightlab.mission import Mission
 from flightlab.plant import Health, Observation, Plant
+from flightlab.settings.plant import CrazyflieConfig
 
 # cflib reports link errors through logging; the plant turns them into health and errors, so keep
 # them off stderr unless the application configures logging itself.

@@ -29,8 +29,9 @@ import numpy as np
 
 from flightlab import dynamics
 from flightlab.clock import Clock, MonotonicClock
-from flightlab.mission import Mission, Sim
+from flightlab.mission import Mission
 from flightlab.plant import Health, Observation, Plant
+from flightlab.settings.plant import Sim
 
 
 def _lag_gain(dt_s: float, tau_s: float) -> float:

@@ -1,7 +1,8 @@
 """Fitting and refitting the learned CBF: from demonstrations P_dem, then with runtime data P_RL.
 
 This is what ``flightlab cbf fit`` and the training loop call; the mathematics lives in
-``safety/learned.py``.
+``safety/learned_fit.py`` (the fit), ``safety/learned_report.py`` (its validity report) and
+``safety/learned_aggregate.py`` (P_RL), the checkpoint in ``safety/learned_checkpoint.py``.
 
 Example::
 
@@ -20,19 +21,15 @@ import numpy as np
 
 from flightlab.demos import Demos
 from flightlab.errors import ConfigError
-from flightlab.mission import CbfLayer, Mission
+from flightlab.mission import Mission
+from flightlab.settings.safety import CbfLayer
 from safety.cbf import class_k
 from safety.chain import check_compatible
-from safety.learned import (
-    Checkpoint,
-    Fit,
-    PairData,
-    expert_pairs,
-    fit_barrier,
-    save_checkpoint,
-    select_runtime_pairs,
-    validity_report,
-)
+from safety.learned import PairData, expert_pairs
+from safety.learned_aggregate import select_runtime_pairs
+from safety.learned_checkpoint import Checkpoint, save_checkpoint
+from safety.learned_fit import Fit, fit_barrier
+from safety.learned_report import validity_report
 
 
 def mission_alpha(mission: Mission) -> tuple[str, float]:
@@ -111,7 +108,15 @@ def _report(
 ) -> dict:
     cfg = mission.learned_cbf
     return validity_report(
-        fit, mission, cfg, class_k(*alpha), _alpha_torch(*alpha), held, train, seed=cfg.seed
+        fit,
+        mission.zone,
+        mission.actions,
+        cfg,
+        class_k(*alpha),
+        _alpha_torch(*alpha),
+        held,
+        train,
+        seed=cfg.seed,
     )
 
 
@@ -119,14 +124,14 @@ def refit(ckpt: Checkpoint, mission: Mission, states: np.ndarray, actions: np.nd
     """Aggregate runtime pairs into P_exp = P_dem u P_RL and refit from the previous parameters.
 
     ``states`` ``(T, N, 3)`` and ``actions`` ``(T, N, 2)`` are X_RL (the most recent executed
-    pairs); P_RL is chosen from them by :func:`safety.learned.select_runtime_pairs` with the
+    pairs); P_RL is chosen from them by :func:`safety.learned_aggregate.select_runtime_pairs` with the
     checkpoint's h, and added to the P_RL the checkpoint already holds.
     """
     _check_constraints(mission)
     layer = next((x for x in mission.safety.chain if isinstance(x, CbfLayer)), CbfLayer())
     check_compatible(
         ckpt,
-        mission,
+        mission.zone,
         dataclasses.replace(layer, alpha=ckpt.alpha[0], alpha_gain=ckpt.alpha[1]),
         "checkpoint",
     )
@@ -141,7 +146,7 @@ def refit(ckpt: Checkpoint, mission: Mission, states: np.ndarray, actions: np.nd
     )
     mission = mission.replace(learned_cbf=cfg)
     alpha = ckpt.alpha
-    new, counts = select_runtime_pairs(states, actions, mission, ckpt.model_numpy(), cfg)
+    new, counts = select_runtime_pairs(states, actions, mission.zone, ckpt.model_numpy(), cfg)
     rl = PairData(
         np.concatenate([ckpt.rl.z, new.z]),
         np.concatenate([ckpt.rl.zdot, new.zdot]),
@@ -150,7 +155,7 @@ def refit(ckpt: Checkpoint, mission: Mission, states: np.ndarray, actions: np.nd
     z = np.concatenate([ckpt.dem.z, rl.z])
     zdot = np.concatenate([ckpt.dem.zdot, rl.zdot])
     fit = fit_barrier(
-        z, zdot, cfg, _alpha_torch(*alpha), init=ckpt.net.state_dict(), epochs=cfg.refit_epochs
+        z, zdot, cfg, _alpha_torch(*alpha), init=ckpt.model_numpy(), epochs=cfg.refit_epochs
     )
     report = _report(fit, mission, alpha, ckpt.heldout_states, ckpt.train_states)
     entry = {
@@ -178,12 +183,14 @@ def save(result: CbfResult, path: str | Path) -> Path:
     """Write the checkpoint (and nothing else)."""
     save_checkpoint(
         str(path),
-        result.fit,
-        mission=result.mission,
+        result.fit.model_numpy(),
+        mission_name=result.mission.name,
+        zone=result.mission.zone,
         cfg=result.mission.learned_cbf,
         alpha=result.alpha,
         dem=result.dem,
         rl=result.rl,
+        z_layer=result.fit.sets.z_layer,
         report=result.report,
         refits=result.refits,
         heldout_states=result.heldout_states,

@@ -33,7 +33,7 @@ import numpy as np
 from flightlab import errors
 from flightlab.config import parse, short_repr
 from flightlab.errors import ConfigError, FlightlabError
-from flightlab.mission import MAX_AGENTS, Episodes, Override, load_mission
+from flightlab.mission import MAX_AGENTS, Episodes, Mission, Override, load_mission
 from flightlab.records import claim_run_dir
 from flightlab.signals import interrupt_reason, signals_as_interrupts
 
@@ -153,6 +153,14 @@ def make_run_dir(root: Path, mission_name: str) -> Path:
     raise ConfigError("--runs-dir", f"cannot find a free run directory name in {root}")
 
 
+def _load_mission(path: str, overrides: Sequence[Override] = ()) -> Mission:
+    """The mission file at ``path``, validated with ``overrides``, its starts checked against
+    its safety chain (what every command that flies, trains or checks a mission loads)."""
+    from safety.chain import check_starts
+
+    return load_mission(path, overrides, check=check_starts)
+
+
 def _overrides(args: argparse.Namespace) -> list[Override]:
     """The mission fields the command line overrides (``fly``, ``demos``), as overrides."""
     from safety.chain import chain_override
@@ -210,7 +218,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
     from flightlab.runner import run_flight
     from flightlab.telemetry import barrier_for, open_flight_telemetry
 
-    mission = load_mission(args.mission, _overrides(args))
+    mission = _load_mission(args.mission, _overrides(args))
     target = _rerun_target(args)  # a bad URL or a busy port fails before anything is written
     clock = MonotonicClock()
     policy_name = args.policy or mission.policy.type
@@ -288,7 +296,7 @@ def cmd_vcf(args: argparse.Namespace) -> int:
 
     starts = names = None
     if args.mission:
-        mission = load_mission(args.mission)
+        mission = _load_mission(args.mission)
         if args.count is not None and args.count != mission.n_agents:
             raise ConfigError(
                 "--count", f"{args.count} vehicles for a mission of {mission.n_agents} agents"
@@ -347,7 +355,7 @@ def cmd_demos(args: argparse.Namespace) -> int:
         path = save_demos(demos, args.out)
         print(f"{len(demos)} demonstration pairs from {len(args.from_run)} run(s) -> {path}")
         return errors.EXIT_OK
-    mission = load_mission(args.mission, _overrides(args))
+    mission = _load_mission(args.mission, _overrides(args))
     run_dir = make_run_dir(Path(args.runs_dir), f"{mission.name}-demos")
     demos, result = record_demos(
         mission, run_dir, start_noise_m=args.start_noise, start_heading_rad=args.start_heading
@@ -395,7 +403,7 @@ def cmd_cbf(args: argparse.Namespace) -> int:
     from flightlab.demos import load_demos
     from flightlab.plots import plot_barriers
     from flightlab.records import write_json_atomic
-    from safety.learned import load_checkpoint
+    from safety.learned_checkpoint import load_checkpoint
 
     def finish(result: cbf.CbfResult, out_dir: Path, prev: object | None) -> int:
         path = cbf.save(result, out_dir / "cbf.pt")
@@ -422,7 +430,7 @@ def cmd_cbf(args: argparse.Namespace) -> int:
         if not Path(args.out).is_dir():  # checked before a fit that may take minutes
             raise ConfigError("--out", f"{args.out} is a file; give a directory")
     if args.cbf_command == "fit":
-        mission = load_mission(args.mission)
+        mission = _load_mission(args.mission)
         demos = load_demos(args.demos)
         out_dir = (
             Path(args.out) if args.out else make_run_dir(Path(args.runs_dir), f"{mission.name}-cbf")
@@ -434,13 +442,13 @@ def cmd_cbf(args: argparse.Namespace) -> int:
         from flightlab.records import load_records
 
         ckpt = load_checkpoint(args.checkpoint)
-        mission = load_mission(args.mission)
+        mission = _load_mission(args.mission)
         states, actions = [], []
         for run in args.runs:
             rec = load_records(run)
             states.append(rec.state)
             actions.append(rec.executed)
-        from safety.learned import RuntimeWindow
+        from safety.learned_aggregate import RuntimeWindow
 
         window = RuntimeWindow(mission.learned_cbf.window)
         for s_, a_ in zip(states, actions):
@@ -506,7 +514,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         return errors.EXIT_OK
     if not args.mission:
         raise ConfigError("train", "give a MISSION (or --from-runs RUN... --init CHECKPOINT)")
-    mission = load_mission(args.mission, [Override("--seed", "seed", args.seed)])
+    mission = _load_mission(args.mission, [Override("--seed", "seed", args.seed)])
     try:
         parse(Episodes, {"count": args.episodes})
     except ConfigError as err:
@@ -585,7 +593,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 def cmd_check(args: argparse.Namespace) -> int:
     """Validate a mission and print it fully resolved."""
-    mission = load_mission(args.mission)
+    mission = _load_mission(args.mission)
     print(json.dumps(mission.to_data(), indent=2))
     return errors.EXIT_OK
 

@@ -127,7 +127,7 @@ def demos_from_runs(run_dirs: list[Path], mission: Mission | None = None) -> Dem
         m = mission or mission_from_data(rec.meta["mission"], f"{run_dir}/records.sqlite")
         if m.n_agents != rec.state.shape[1]:
             raise DataError(f"{run_dir}: {rec.state.shape[1]} agents, the mission has {m.n_agents}")
-        zone = SafeZone(m)
+        zone = SafeZone(m.zone)
         acted = np.isfinite(rec.executed).all(axis=(1, 2))
         inside = np.all(zone.flat_margins(rec.state) > 0.0, axis=-1)
         keep = acted & inside

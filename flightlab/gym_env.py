@@ -44,7 +44,7 @@ class FlightlabEnv(gym.Env):
         self.observation_space = gym.spaces.Box(-4.0, 4.0, (n,), np.float32)
         self.action_space = gym.spaces.Box(-1.0, 1.0, (2 * mission.n_agents,), np.float32)
         self._chain = build_chain(self.mission)
-        self._zone = SafeZone(self.mission)
+        self._zone = SafeZone(self.mission.zone)
         self._sim = VecSim(self.mission, 1)
         self._start_barriers = start_barriers(self.mission)
         self._steps = 0

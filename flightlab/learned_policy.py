@@ -7,12 +7,13 @@ comes from.
     policy = LearnedPolicy.from_checkpoint(mission, "runs/t/checkpoint.pt")
     action = policy.act(obs)  # (N, 2)
 
-The checkpoint is written by :meth:`flightlab.train.Trainer.save`; this module only reads it,
-so a flight imports no trainer.
+The checkpoint is written by :meth:`flightlab.train.Trainer.save` (through
+:func:`torch_save_atomic`); this module reads it, so a flight imports no trainer.
 """
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Any
 
@@ -23,10 +24,19 @@ from flightlab.errors import ConfigError, DataError
 from flightlab.mission import Mission
 from flightlab.observation import obs_dim, observe
 from flightlab.td3 import Actor, InferenceActor, to_action
-from safety.learned import UNREADABLE_CHECKPOINT
+from safety.learned_checkpoint import UNREADABLE_CHECKPOINT
 
 #: Format of a training ``checkpoint.pt`` (its ``format_version``).
 CHECKPOINT_VERSION = 1
+
+
+def torch_save_atomic(obj: Any, path: Path) -> None:
+    """``torch.save`` to a temporary file beside ``path``, then rename: a reader never sees a
+    half-written file (a kill leaves the old one)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
 
 
 def load_training_checkpoint(path: Path) -> dict:

@@ -114,9 +114,9 @@ class Expert:
         self.gain, self.range_m = p.avoid_gain, p.avoid_range_m
         self.low, self.high = mission.actions.low, mission.actions.high
         self.v_max = float(mission.actions.v[1])
-        c = mission.constraints
-        self.agent_keep = c.collision.min_separation_m if c.collision else 0.0
-        clear = c.obstacle.clearance_m if c.obstacle else 0.0
+        zone = mission.zone
+        self.agent_keep = zone.min_separation_m or 0.0
+        clear = zone.clearance_m or 0.0
         self.centres = np.array([o.centre for o in mission.obstacles], float).reshape(-1, 2)
         self.obstacle_keep = np.array([o.radius_m + clear for o in mission.obstacles], float)
 

@@ -13,7 +13,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from flightlab.mission import CbfLayer, Mission
+from flightlab.mission import Mission
+from flightlab.settings.safety import CbfLayer
 from safety.barriers import Barrier, LookaheadBarriers
 
 #: Draws before a start falls back to the mission's own (which the mission check keeps inside).
@@ -24,7 +25,7 @@ def start_barriers(mission: Mission, extra: Sequence[Barrier] = ()) -> list[Barr
     """The barriers a start must satisfy: the analytic look-ahead barriers at the look-ahead of
     the mission's CBF layer (0.05 m without one), and ``extra`` (a learned CBF's)."""
     ahead = [s.lookahead_m for s in mission.safety.chain if isinstance(s, CbfLayer)]
-    return [LookaheadBarriers(mission, ahead[0] if ahead else 0.05), *extra]
+    return [LookaheadBarriers(mission.zone, ahead[0] if ahead else 0.05), *extra]
 
 
 def sample_start(

@@ -21,7 +21,7 @@ class SummaryAccumulator:
 
     def __init__(self, mission: Mission, layer_names: tuple[str, ...]) -> None:
         self.mission = mission
-        self.zone = SafeZone(mission)
+        self.zone = SafeZone(mission.zone)
         self.layer_names = layer_names
         self.violations = dict.fromkeys(CONSTRAINT_TYPES, 0)
         self.interventions = dict.fromkeys(layer_names, 0)

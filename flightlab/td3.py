@@ -31,7 +31,7 @@ import torch
 from torch import nn
 
 from flightlab.errors import ConfigError
-from flightlab.mission import TD3Config
+from flightlab.settings.learning import TD3Config
 
 
 class Batch(NamedTuple):

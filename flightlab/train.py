@@ -38,17 +38,18 @@ import torch
 from drivers.sim import VecSim
 from flightlab import signals
 from flightlab.errors import ConfigError, DataError
-from flightlab.learned_policy import CHECKPOINT_VERSION, load_training_checkpoint
-from flightlab.mission import CbfLayer, Mission, ShieldLayer, TD3Config
+from flightlab.learned_policy import CHECKPOINT_VERSION, load_training_checkpoint, torch_save_atomic
+from flightlab.mission import Mission
 from flightlab.observation import obs_dim, observe
 from flightlab.records import write_json_atomic
 from flightlab.reward import all_at_goal, outside_workspace, reward
+from flightlab.settings.learning import TD3Config
+from flightlab.settings.safety import CbfLayer, ShieldLayer
 from flightlab.starts import sample_start, start_barriers
 from flightlab.td3 import TD3, ExplorationNoise, ReplayBuffer, from_action, to_action
 from flightlab.telemetry import NullTrainingTelemetry, TrainingTelemetry
 from safety.chain import ARMS, build_chain, select_chain
 from safety.constraints import CONSTRAINT_TYPES, SafeZone
-from safety.learned import torch_save_atomic
 
 
 def arm_mission(mission: Mission, arm: str, cbf_checkpoint: Path | None) -> Mission:
@@ -101,7 +102,7 @@ class Trainer:
         self.agent = TD3(self.n_obs, self.n_act, self.cfg, seed)
         self.buffer = ReplayBuffer(self.cfg.buffer_size, self.n_obs, self.n_act)
         self.rng = np.random.default_rng(seed)
-        self.zone = SafeZone(mission)
+        self.zone = SafeZone(mission.zone)
         self.episodes: list[dict[str, Any]] = []
         self.total_steps = 0
         self.batches = 0
@@ -435,7 +436,7 @@ class Trainer:
         self.telemetry.episodes(self.episodes)  # a resumed run's earlier episodes
         if self.arm != "rl":
             self.telemetry.barrier(self.refits, self.cbf_path)
-        from safety.learned import RuntimeWindow
+        from safety.learned_aggregate import RuntimeWindow
 
         self.window = RuntimeWindow(self.base.learned_cbf.window)
         if self.window_init is not None:
@@ -515,7 +516,7 @@ class Trainer:
 
     def _refit(self, dest: Path) -> None:
         from flightlab import cbf
-        from safety.learned import load_checkpoint
+        from safety.learned_checkpoint import load_checkpoint
 
         result = cbf.refit(
             load_checkpoint(str(self.cbf_path)), self.base, self.window.states, self.window.actions

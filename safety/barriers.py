@@ -6,7 +6,8 @@ joint state ``x`` ``(N, 3)``, each non-negative on the safe set, returned with t
 depends on (the QP's matrix is set up once with that pattern). The learned barrier of
 ``safety/learned.py`` (a later part) implements the same interface.
 
-:class:`LookaheadBarriers` are the analytic barriers of the mission's safe zone Z; with
+:class:`LookaheadBarriers` are the analytic barriers of the mission's safe zone Z (its
+:class:`~flightlab.mission.ZoneSpec`); with
 ``lookahead_m=0`` they are exactly Z's constraints on the agents' positions, with gradients.
 
 Why a look-ahead point. A unicycle's position ``p`` has ``dp/dt = v [cos th, sin th]``: a barrier
@@ -30,7 +31,7 @@ agents, not with the pairs (``docs/safety-chain.md``, "Sparse pairs").
 
 Example::
 
-    b = LookaheadBarriers(mission, lookahead_m=0.05)
+    b = LookaheadBarriers(mission.zone, lookahead_m=0.05)
     h, dh = b.evaluate(state)        # (m,), (m, N, 3)
     rows = b.evaluate_rows(state, b.select(collision=(i, j)))   # only those pairs' rows
 """
@@ -41,7 +42,7 @@ from typing import NamedTuple, Protocol
 
 import numpy as np
 
-from flightlab.mission import Mission
+from flightlab.mission import Actions, ZoneSpec
 from safety.pairs import pair_indices, pair_positions
 
 
@@ -94,31 +95,29 @@ def lookahead_points(state: np.ndarray, l_m: float) -> np.ndarray:
 
 
 class LookaheadBarriers:
-    """The mission's geometric constraints as barriers on look-ahead points (see module doc)."""
+    """The safe zone's constraints as barriers on look-ahead points (see module doc)."""
 
-    def __init__(self, mission: Mission, lookahead_m: float = 0.05) -> None:
+    def __init__(self, zone: ZoneSpec, lookahead_m: float = 0.05) -> None:
         if lookahead_m < 0.0:
             raise ValueError(f"lookahead_m must be >= 0, got {lookahead_m}")
         self.l = float(lookahead_m)
-        n = mission.n_agents
+        n = zone.n_agents
         self.n_agents = n
-        c = mission.constraints
         pi, pj = pair_indices(n)
         self._pi, self._pj = pi, pj
-        self._coll = c.collision.min_separation_m + 2 * self.l if c.collision and n > 1 else None
-        self._conn = (
-            c.connectivity.max_separation_m - 2 * self.l if c.connectivity and n > 1 else None
-        )
-        if c.obstacle and mission.obstacles:
-            self._centres = np.array([o.centre for o in mission.obstacles], dtype=float)
-            self._keep = np.array([o.radius_m for o in mission.obstacles]) + c.obstacle.clearance_m
+        d_min, d_max = zone.min_separation_m, zone.max_separation_m
+        self._coll = d_min + 2 * self.l if d_min is not None and n > 1 else None
+        self._conn = d_max - 2 * self.l if d_max is not None and n > 1 else None
+        if zone.clearance_m is not None and zone.obstacles:
+            self._centres = np.array([o.centre for o in zone.obstacles], dtype=float)
+            self._keep = np.array([o.radius_m for o in zone.obstacles]) + zone.clearance_m
             self._keep = self._keep + self.l
         else:
             self._centres = np.zeros((0, 2))
             self._keep = np.zeros(0)
-        ws = mission.workspace
-        if c.boundary:
-            s = c.boundary.margin_m + self.l
+        ws = zone.workspace
+        if zone.boundary_margin_m is not None:
+            s = zone.boundary_margin_m + self.l
             self._walls = np.array([ws.x[0] + s, ws.x[1] - s, ws.y[0] + s, ws.y[1] - s])
         else:
             self._walls = None
@@ -356,28 +355,28 @@ _NONE = np.zeros(0, np.intp)
 
 
 def sampled_data_margin(
-    mission: Mission, lookahead_m: float, delay_s: float = 0.0
+    zone: ZoneSpec, actions: Actions, dt_s: float, lookahead_m: float, delay_s: float = 0.0
 ) -> dict[str, float]:
     """The rate margin ``nu`` (m/s) per row kind that makes a sampled loop keep ``h >= 0``.
 
-    The CBF condition ``dh/dt + alpha h >= 0`` holds at the sample; over the step ``dt`` (and
+    The CBF condition ``dh/dt + alpha h >= 0`` holds at the sample; over the step ``dt_s`` (and
     ``delay_s`` of observation latency and actuation lag) the state moves and ``dh/dt`` drifts by
     at most ``a`` per second, where ``a`` bounds ``d/dt (grad h . g(x) u)`` for inputs within the
     action bounds (the derivation is in ``docs/safety-chain.md``). Imposing the condition with
     ``nu = a (dt / 2 + delay_s)`` added gives ``h_{k+1} >= (1 - alpha dt) h_k`` at every tick.
     """
-    c = mission.constraints
-    a = mission.actions
+    a = actions
     v_m = max(abs(a.v[0]), abs(a.v[1]))
     w_m = max(abs(a.omega[0]), abs(a.omega[1]))
     ahead = float(lookahead_m)
-    dt = mission.dt_s
+    dt = dt_s
     s_max = float(np.hypot(v_m, ahead * w_m))  # the fastest a look-ahead point moves, m/s
     turn = w_m * s_max  # the look-ahead point's acceleration bound, m/s^2
     accel = {"collision": 2.0 * turn, "obstacle": turn, "boundary": turn}
-    if c.connectivity and mission.n_agents > 1:
+    d_max = zone.max_separation_m
+    if d_max is not None and zone.n_agents > 1:
         # The pair's direction turns at |dq_rel| / r; rows that can reach h = 0 within a step
         # have r >= d_max - 2 l - 4 s_max dt.
-        r_min = max(c.connectivity.max_separation_m - 2.0 * ahead - 4.0 * s_max * dt, 1e-3)
+        r_min = max(d_max - 2.0 * ahead - 4.0 * s_max * dt, 1e-3)
         accel["connectivity"] = 2.0 * turn + (2.0 * s_max) ** 2 / r_min
     return {kind: acc * (0.5 * dt + delay_s) for kind, acc in accel.items()}

@@ -46,7 +46,7 @@ those of the plain QP.
 
 Example::
 
-    cbf = CbfQpFilter(LookaheadBarriers(mission), mission.actions.low, mission.actions.high)
+    cbf = CbfQpFilter(LookaheadBarriers(mission.zone), mission.actions.low, mission.actions.high)
     out = cbf.filter(state, proposed)
     out.action, out.reason, out.details["solve_s"]
 """

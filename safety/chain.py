@@ -1,7 +1,13 @@
-"""Build a mission's safety chain from its configuration.
+"""Build a mission's safety chain from its configuration, and check the mission against it.
+
+Each layer and barrier takes only what it needs of the mission: its layer spec, the safe zone's
+parameters (:attr:`~flightlab.mission.Mission.zone`), the action bounds, the control period.
+:func:`check_starts` is the mission's check that needs the barriers (the starts inside every
+CBF's safe set); whatever loads a mission to fly, train or check it passes it to the loader.
 
 Example::
 
+    mission = load_mission("missions/obstacles.yaml", check=check_starts)
     chain = build_chain(mission)          # for example [cbf, shield, bounds]
 """
 
@@ -14,12 +20,11 @@ import numpy as np
 
 from flightlab.config import short_repr, to_data
 from flightlab.errors import ConfigError
-from flightlab.mission import (
+from flightlab.mission import Mission, Override, ZoneSpec
+from flightlab.settings.safety import (
     BoundsLayer,
     CbfLayer,
     LayerSpec,
-    Mission,
-    Override,
     PassthroughLayer,
     ShieldLayer,
     parse_safety,
@@ -28,32 +33,35 @@ from safety.barriers import LookaheadBarriers, sampled_data_margin
 from safety.cbf import CbfQpFilter, SparseCbfQpFilter, class_k
 from safety.constraints import SafeZone
 from safety.layers import Bounds, Passthrough, SafetyChain, SafetyLayer
+from safety.learned import LearnedBarriers
+from safety.learned_checkpoint import load_checkpoint
 from safety.shield import PredictiveShield
 
 if TYPE_CHECKING:
-    from safety.learned import Checkpoint
+    from safety.learned_checkpoint import Checkpoint
 
 
 def build_layer(spec: LayerSpec, mission: Mission) -> SafetyLayer:
     """The layer a chain entry of the mission describes."""
     low, high = mission.actions.low, mission.actions.high
+    zone = mission.zone
     if isinstance(spec, PassthroughLayer):
         return Passthrough()
     if isinstance(spec, BoundsLayer):
         return Bounds(low, high)
     if isinstance(spec, CbfLayer):
         if spec.barrier == "learned":
-            from safety.learned import LearnedBarriers, load_checkpoint
-
             ckpt = load_checkpoint(str(spec.checkpoint))
-            check_compatible(ckpt, mission, spec, "safety.chain.checkpoint")
-            barrier = LearnedBarriers(mission, ckpt.model_numpy(), ckpt.lookahead_m)
+            check_compatible(ckpt, zone, spec, "safety.chain.checkpoint")
+            barrier = LearnedBarriers(zone, ckpt.model_numpy(), ckpt.lookahead_m)
             margin = None  # the learned rows carry the paper's Lipschitz margins instead
         else:
-            barrier = LookaheadBarriers(mission, spec.lookahead_m)
+            barrier = LookaheadBarriers(zone, spec.lookahead_m)
             margin = None
             if spec.sampled_margin:
-                nu = sampled_data_margin(mission, spec.lookahead_m, spec.delay_s)
+                nu = sampled_data_margin(
+                    zone, mission.actions, mission.dt_s, spec.lookahead_m, spec.delay_s
+                )
                 margin = np.array([nu[k] for k in barrier.kinds])
         alpha = class_k(spec.alpha, spec.alpha_gain)
         sparse = spec.pairs == "sparse" and isinstance(barrier, LookaheadBarriers)
@@ -70,7 +78,7 @@ def build_layer(spec: LayerSpec, mission: Mission) -> SafetyLayer:
     if isinstance(spec, ShieldLayer):
         seed = mission.seed if spec.seed is None else spec.seed
         return PredictiveShield(
-            SafeZone(mission),
+            SafeZone(zone),
             low,
             high,
             mission.dt_s,
@@ -119,9 +127,12 @@ def chain_variant(chain: tuple[LayerSpec, ...], variant: str) -> tuple[LayerSpec
 
 
 def select_chain(mission: Mission, variant: str) -> Mission:
-    """The mission with its chain replaced by a named variant (see :func:`chain_variant`)."""
+    """The mission with its chain replaced by a named variant (see :func:`chain_variant`),
+    its starts checked against that chain (:func:`check_starts`)."""
     layers = chain_variant(mission.safety.chain, variant)
-    return mission.replace(safety=dataclasses.replace(mission.safety, chain=layers))
+    chosen = mission.replace(safety=dataclasses.replace(mission.safety, chain=layers))
+    check_starts(chosen)
+    return chosen
 
 
 def chain_override(variant: str) -> Override:
@@ -139,13 +150,32 @@ def chain_override(variant: str) -> Override:
     return Override("--chain", "safety", apply, variant)
 
 
-def check_compatible(ckpt: Checkpoint, mission: Mission, layer: CbfLayer, source: str) -> None:
-    """A checkpoint may filter a mission only with the same constraints and alpha."""
-    c = mission.constraints
-    mine = (
-        c.collision.min_separation_m if c.collision else None,
-        c.connectivity.max_separation_m if c.connectivity else None,
-    )
+def check_starts(mission: Mission) -> None:
+    """The starts must lie in the safe set of every analytic CBF layer of the mission's chain.
+
+    A mission's own check that needs the barriers, so it runs where they are known: pass it to
+    the loader (``load_mission(path, overrides, check=check_starts)``) wherever a mission is
+    loaded to fly, train or check, and an error reads like the schema's (with the flags that
+    caused it). Raises :class:`ConfigError` at ``agents``.
+    """
+    for k, layer in enumerate(mission.safety.chain):
+        if not isinstance(layer, CbfLayer) or layer.barrier != "analytic":
+            continue
+        barrier = LookaheadBarriers(mission.zone, layer.lookahead_m)
+        h, _ = barrier.evaluate(mission.starts)
+        if len(h) and h.min() < 0.0:
+            bad = barrier.labels[int(np.argmin(h))]
+            raise ConfigError(
+                "agents",
+                f"a start violates the CBF's barrier {bad} (by {-h.min():.3f} m with look-ahead "
+                f"{layer.lookahead_m} m, safety.chain[{k}]): the filter would start outside its "
+                "safe set; move the start or turn it away",
+            )
+
+
+def check_compatible(ckpt: Checkpoint, zone: ZoneSpec, layer: CbfLayer, source: str) -> None:
+    """A checkpoint may filter a safe zone only with the same separations and alpha."""
+    mine = (zone.min_separation_m, zone.max_separation_m)
     if mine != (ckpt.min_separation_m, ckpt.max_separation_m):
         raise ConfigError(
             source,

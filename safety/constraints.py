@@ -14,7 +14,7 @@ bound within its horizon).
 
 Example::
 
-    zone = SafeZone(mission)
+    zone = SafeZone(mission.zone)
     zone.violations(state)      # {"collision": 0.0, "connectivity": 0.12, ...} worst amounts, m
 """
 
@@ -25,7 +25,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from flightlab.mission import Mission
+from flightlab.mission import ZoneSpec
 from safety.pairs import pair_indices  # noqa: F401 - used here and re-exported
 
 CONSTRAINT_TYPES: tuple[str, ...] = ("collision", "connectivity", "obstacle", "boundary")
@@ -84,20 +84,19 @@ class Margins:
 
 
 class SafeZone:
-    """The analytic constraints of a mission; holds configuration only."""
+    """The analytic constraints of a safe zone; holds configuration only."""
 
-    def __init__(self, mission: Mission) -> None:
-        c = mission.constraints
-        self.n_agents = mission.n_agents
-        self.d_min = c.collision.min_separation_m if c.collision else None
-        self.d_max = c.connectivity.max_separation_m if c.connectivity else None
-        self.centres = np.array([o.centre for o in mission.obstacles], dtype=float).reshape(-1, 2)
-        radii = np.array([o.radius_m for o in mission.obstacles], dtype=float)
-        self.keep_out = radii + (c.obstacle.clearance_m if c.obstacle else 0.0)
-        self.obstacles_on = c.obstacle is not None and len(mission.obstacles) > 0
-        ws = mission.workspace
+    def __init__(self, zone: ZoneSpec) -> None:
+        self.n_agents = zone.n_agents
+        self.d_min = zone.min_separation_m
+        self.d_max = zone.max_separation_m
+        self.centres = np.array([o.centre for o in zone.obstacles], dtype=float).reshape(-1, 2)
+        radii = np.array([o.radius_m for o in zone.obstacles], dtype=float)
+        self.keep_out = radii + (zone.clearance_m or 0.0)
+        self.obstacles_on = zone.clearance_m is not None and len(zone.obstacles) > 0
+        ws = zone.workspace
         self.bounds = np.array([ws.x[0], ws.x[1], ws.y[0], ws.y[1]])
-        self.boundary_margin = c.boundary.margin_m if c.boundary else None
+        self.boundary_margin = zone.boundary_margin_m
 
     def margins(self, state: np.ndarray, pairs: PairSubset | None = None) -> Margins:
         """All constraint margins of ``state`` ``(..., N, 3)``; with ``pairs``, the collision

@@ -22,7 +22,7 @@ k-d tree, ``safety/neighbours.py``). It accepts exactly the candidates the dense
 
 Example::
 
-    shield = PredictiveShield(SafeZone(mission), low, high, mission.dt_s, horizon=10)
+    shield = PredictiveShield(SafeZone(mission.zone), low, high, mission.dt_s, horizon=10)
     out = shield.filter(state, cbf_action)
     out.reason, out.details["tries"]      # "pass" | "resampled" | "fallback_stop"
 """

@@ -17,7 +17,7 @@ def rows(b, state):
 
 
 def test_pair_barriers_by_hand():
-    b = LookaheadBarriers(make_mission("connectivity"), lookahead_m=0.05)
+    b = LookaheadBarriers(make_mission("connectivity").zone, lookahead_m=0.05)
     r = rows(b, [[0, 0, np.pi / 2], [1, 0, np.pi / 2]])
     # p~1 = (0, 0.05), p~2 = (1, 0.05): distance 1.
     h, dh = r["collision:0-1"]
@@ -31,7 +31,7 @@ def test_pair_barriers_by_hand():
 
 def test_obstacle_and_boundary_barriers_by_hand():
     m = make_mission("obstacles")
-    b = LookaheadBarriers(m, lookahead_m=0.05)
+    b = LookaheadBarriers(m.zone, lookahead_m=0.05)
     # Agent 0 at (-1.2, 0.4) heading +x towards obstacle 0 at (-0.6, 0.4), radius 0.25.
     r = rows(b, [[-1.2, 0.4, 0.0], [-1.2, -0.4, 0.0]])
     h, dh = r["obstacle:0-0"]
@@ -49,7 +49,7 @@ def test_obstacle_and_boundary_barriers_by_hand():
 @pytest.mark.parametrize("path", MISSIONS, ids=lambda p: p.stem)
 def test_gradients_match_finite_differences(path):
     m = load_mission(path)
-    b = LookaheadBarriers(m, 0.07)
+    b = LookaheadBarriers(m.zone, 0.07)
     rng = np.random.default_rng(0)
     for _ in range(5):
         x = m.starts + rng.normal(0, 0.3, m.starts.shape)
@@ -69,8 +69,8 @@ def test_gradients_match_finite_differences(path):
 @pytest.mark.parametrize("path", MISSIONS, ids=lambda p: p.stem)
 def test_safe_lookahead_points_imply_safe_agents(path):
     m = load_mission(path)
-    b = LookaheadBarriers(m, 0.1)
-    zone = SafeZone(m)
+    b = LookaheadBarriers(m.zone, 0.1)
+    zone = SafeZone(m.zone)
     rng = np.random.default_rng(1)
     lo = np.array([m.workspace.x[0], m.workspace.y[0], -np.pi])
     hi = np.array([m.workspace.x[1], m.workspace.y[1], np.pi])

@@ -23,7 +23,7 @@ def one_agent_mission():
 def test_single_active_row_matches_closed_form():
     m = one_agent_mission()
     cbf = CbfQpFilter(
-        LookaheadBarriers(m, 0.05), m.actions.low, m.actions.high, class_k("linear", 2.0)
+        LookaheadBarriers(m.zone, 0.05), m.actions.low, m.actions.high, class_k("linear", 2.0)
     )
     x = np.array([[1.85, 0.0, 0.3]])
     u_rl = np.array([[0.45, 0.4]])
@@ -41,7 +41,7 @@ def test_single_active_row_matches_closed_form():
 
 def test_satisfied_rows_pass_without_solving():
     m = one_agent_mission()
-    cbf = CbfQpFilter(LookaheadBarriers(m), m.actions.low, m.actions.high)
+    cbf = CbfQpFilter(LookaheadBarriers(m.zone), m.actions.low, m.actions.high)
     out = cbf.filter(np.array([[0.0, 0.0, 0.0]]), np.array([[0.3, 0.2]]))
     assert out.reason == "pass" and cbf.solves == 0
     np.testing.assert_array_equal(out.action, [[0.3, 0.2]])
@@ -83,7 +83,7 @@ def reference_qp(u_rl, lg, b, w, low, high):
 
 def test_matches_a_dense_reference_solver():
     m = make_mission("obstacles")
-    cbf = CbfQpFilter(LookaheadBarriers(m), m.actions.low, m.actions.high)
+    cbf = CbfQpFilter(LookaheadBarriers(m.zone), m.actions.low, m.actions.high)
     rng = np.random.default_rng(4)
     low, high = np.tile(m.actions.low, 2), np.tile(m.actions.high, 2)
     w = 1.0 / (high - low) ** 2
@@ -115,7 +115,7 @@ def test_cubic_class_k():
 
 def test_non_finite_input_stops_and_does_not_poison_later_solves():
     m = make_mission("obstacles")
-    cbf = CbfQpFilter(LookaheadBarriers(m), m.actions.low, m.actions.high)
+    cbf = CbfQpFilter(LookaheadBarriers(m.zone), m.actions.low, m.actions.high)
     x = m.starts.copy()
     x[:, 0] += 0.45  # near obstacles 0 and 1, still inside C
     assert cbf.constraint_rows(x)[0].min() >= 0
@@ -144,11 +144,15 @@ def head_on_pair():
 
 def test_circulation_turns_both_agents_the_same_hand_and_keeps_every_row():
     m, x, u_rl = head_on_pair()
-    plain = CbfQpFilter(LookaheadBarriers(m), m.actions.low, m.actions.high).filter(x, u_rl)
+    plain = CbfQpFilter(LookaheadBarriers(m.zone), m.actions.low, m.actions.high).filter(x, u_rl)
     assert plain.reason == "filtered" and np.all(plain.action[:, 0] < 0.5)
     np.testing.assert_allclose(plain.action[:, 1], 0.0, atol=1e-3)  # nobody turns: deadlock
     cbf = CbfQpFilter(
-        LookaheadBarriers(m), m.actions.low, m.actions.high, circulation_gain=1.0, lookahead_m=0.05
+        LookaheadBarriers(m.zone),
+        m.actions.low,
+        m.actions.high,
+        circulation_gain=1.0,
+        lookahead_m=0.05,
     )
     out = cbf.filter(x, u_rl)
     assert out.reason == "filtered" and out.details["circulation"] > 0.0
@@ -170,7 +174,11 @@ def test_circulation_turns_both_agents_the_same_hand_and_keeps_every_row():
 def test_circulation_leaves_stopping_agents_and_single_agent_rows_alone():
     m, x, _ = head_on_pair()
     cbf = CbfQpFilter(
-        LookaheadBarriers(m), m.actions.low, m.actions.high, circulation_gain=1.0, lookahead_m=0.05
+        LookaheadBarriers(m.zone),
+        m.actions.low,
+        m.actions.high,
+        circulation_gain=1.0,
+        lookahead_m=0.05,
     )
     h, dh = cbf.barrier.evaluate(x)
     u = np.array([0.5, 0.0, 0.0, 0.0])  # b stops: only a runs into the row
@@ -178,7 +186,7 @@ def test_circulation_leaves_stopping_agents_and_single_agent_rows_alone():
     assert du[1] > 0.0 and np.all(du[2:] == 0.0)
     wall = one_agent_mission()
     single = CbfQpFilter(
-        LookaheadBarriers(wall),
+        LookaheadBarriers(wall.zone),
         wall.actions.low,
         wall.actions.high,
         circulation_gain=1.0,
@@ -188,4 +196,4 @@ def test_circulation_leaves_stopping_agents_and_single_agent_rows_alone():
     h1, dh1 = single.barrier.evaluate(x1)
     assert np.all(single.circulation(x1, dh1, np.ones(single.m, bool), np.array([0.45, 0.4])) == 0)
     with pytest.raises(ValueError, match="look-ahead"):
-        CbfQpFilter(LookaheadBarriers(m), m.actions.low, m.actions.high, circulation_gain=1.0)
+        CbfQpFilter(LookaheadBarriers(m.zone), m.actions.low, m.actions.high, circulation_gain=1.0)

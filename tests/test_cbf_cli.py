@@ -9,7 +9,7 @@ import yaml
 from flightlab.cli import main
 from flightlab.demos import record_demos
 from flightlab.mission import Episodes
-from safety.learned import load_checkpoint
+from safety.learned_checkpoint import load_checkpoint
 from tests.conftest import make_mission, mission_data
 
 

@@ -14,7 +14,7 @@ def test_hand_computed_margins_and_violations():
     m = make_mission(
         "obstacles"
     )  # d_min 0.3, d_max 1.5, obstacles r .25/.25/.15 + 0.1, B x±2 y±1.5
-    zone = SafeZone(m)
+    zone = SafeZone(m.zone)
     # Agent 0 at (-0.6, 0.75): 0.35 m from obstacle 0's centre, exactly on its keep-out circle.
     # Agent 1 at (1.0, -1.6): 0.1 m outside B (y < -1.5); 2.35... from agent 0.
     x = np.array([[-0.6, 0.75, 0.0], [1.0, -1.6, 0.0]])
@@ -38,7 +38,7 @@ def test_hand_computed_margins_and_violations():
 
 def test_batched_evaluation_matches_single():
     m = make_mission("swap4")
-    zone = SafeZone(m)
+    zone = SafeZone(m.zone)
     rng = np.random.default_rng(0)
     xs = rng.uniform(-2, 2, (5, 7, 4, 3))
     batched = zone.flat_margins(xs)
@@ -49,12 +49,12 @@ def test_batched_evaluation_matches_single():
 
 def test_zero_lookahead_barriers_are_the_constraints():
     m = make_mission("obstacles")
-    b = LookaheadBarriers(m, lookahead_m=0.0)
+    b = LookaheadBarriers(m.zone, lookahead_m=0.0)
     rng = np.random.default_rng(2)
     for _ in range(20):
         x = rng.uniform([-2, -1.5, -3], [2, 1.5, 3], (2, 3))
         h, dh = b.evaluate(x)
-        margins = SafeZone(m).margins(x)
+        margins = SafeZone(m.zone).margins(x)
         for kind in ("collision", "connectivity", "obstacle", "boundary"):
             rows = [k for k, label in enumerate(b.labels) if label.startswith(kind)]
             assert h[rows].min() == pytest.approx(float(margins.worst(kind)), abs=1e-12)

@@ -29,7 +29,7 @@ def test_record_save_load_round_trip(tmp_path):
     assert loaded.mission == demos.mission
     assert len(loaded) > 300
     # Every pair: state strictly inside Z, action within bounds.
-    assert np.all(SafeZone(m).flat_margins(loaded.states) > 0)
+    assert np.all(SafeZone(m.zone).flat_margins(loaded.states) > 0)
     assert np.all(loaded.actions >= m.actions.low) and np.all(loaded.actions <= m.actions.high)
     # Starts were perturbed: the three episodes begin at different states.
     firsts = loaded.states[loaded.step == 0]
@@ -47,7 +47,7 @@ def test_recorded_flights_keep_only_safe_pairs(tmp_path):
     assert result.summary["violations"]["collision"] > 0
     demos = demos_from_runs([tmp_path / "r"])
     assert 0 < len(demos) < result.summary["steps"]
-    assert np.all(SafeZone(m).flat_margins(demos.states) > 0)
+    assert np.all(SafeZone(m.zone).flat_margins(demos.states) > 0)
 
 
 def test_cli_demos_and_errors(tmp_path, capsys):

@@ -21,7 +21,8 @@ import yaml
 from flightlab.cli import main
 from flightlab.config import MAX_ITEMS
 from flightlab.errors import EXIT_BAD_INPUT, EXIT_BROKEN_PIPE, ConfigError
-from flightlab.mission import MAX_MISSION_BYTES, Episodes, load_mission
+from flightlab.mission import Episodes, load_mission
+from flightlab.mission_file import MAX_MISSION_BYTES
 from flightlab.records import claim_run_dir, write_json_atomic
 from tests.conftest import ROOT, make_mission, mission_data
 

@@ -12,9 +12,8 @@ from collections import defaultdict
 from tests.conftest import ROOT
 
 PACKAGES = ("flightlab", "safety", "drivers")
-#: The cycles still to be taken apart: the mission hands itself to the barriers, which read it,
-#: while the mission's start check builds those barriers. Nothing may join this list.
-KNOWN = [{"flightlab.mission", "safety.barriers"}]
+#: The cycles still to be taken apart (none): nothing may join this list.
+KNOWN: list[set[str]] = []
 
 
 def module_name(path):
@@ -91,7 +90,7 @@ def cycles(graph):
     return out
 
 
-def test_no_import_cycles_beyond_the_known_one():
+def test_no_import_cycles():
     found = cycles(import_graph())
     assert sorted(map(sorted, found)) == sorted(map(sorted, KNOWN)), found
 

@@ -3,29 +3,39 @@
 from __future__ import annotations
 
 import dataclasses
+import json
+import os
+import subprocess
+import sys
 
 import numpy as np
 import pytest
 import torch
+import yaml
 from scipy.spatial import cKDTree
 
-from flightlab.mission import LearnedCbf
+from flightlab.errors import DataError
+from flightlab.settings.learning import LearnedCbf
 from safety.learned import (
-    BarrierNet,
     LearnedBarriers,
-    NumpyBarrier,
+    PairData,
+    expert_pairs,
+    pair_feature_velocity,
+    pair_features,
+    pair_jacobian,
+)
+from safety.learned_aggregate import select_runtime_pairs
+from safety.learned_checkpoint import load_checkpoint, save_checkpoint
+from safety.learned_fit import (
+    BarrierNet,
     Sets,
     _grid_thin,
     build_sets,
     fit_barrier,
     hinge_terms,
-    pair_feature_velocity,
-    pair_features,
-    pair_jacobian,
     sample_layer,
-    select_runtime_pairs,
 )
-from tests.conftest import make_mission
+from tests.conftest import ROOT, make_mission, mission_data
 
 CFG = LearnedCbf()
 
@@ -123,7 +133,7 @@ def test_safe_bar_keeps_expert_points_far_from_the_layer():
 def test_numpy_barrier_matches_autograd_and_finite_differences():
     torch.manual_seed(0)
     net = BarrierNet(2, (16, 16), 3.0)
-    nb = NumpyBarrier(net)
+    nb = net.to_numpy()
     z = np.random.default_rng(2).normal(size=(20, 2))
     h, g = nb(z)
     zt = torch.tensor(z, dtype=torch.float32, requires_grad=True)
@@ -140,7 +150,7 @@ def test_numpy_barrier_matches_autograd_and_finite_differences():
 def test_learned_barrier_rows_and_state_gradient():
     m = make_mission("swap4")
     torch.manual_seed(1)
-    b = LearnedBarriers(m, NumpyBarrier(BarrierNet(2, (8,), 2.0)), 0.05)
+    b = LearnedBarriers(m.zone, BarrierNet(2, (8,), 2.0).to_numpy(), 0.05)
     assert b.n_rows == 6 + 16  # 6 learned pairs, 4 walls x 4 agents
     x = m.starts + np.random.default_rng(3).normal(0, 0.2, (4, 3))
     h, dh = b.evaluate(x)
@@ -175,7 +185,7 @@ def test_selection_rule():
     cfg = dataclasses.replace(
         m.learned_cbf, near_m=0.3, align_min=0.5, boundary_skip_m=0.2, align_with="constraint"
     )
-    model = NumpyBarrier(BarrierNet(2, (4,), 1.0))
+    model = BarrierNet(2, (4,), 1.0).to_numpy()
     states = np.array(
         [
             [[0.0, 0.0, np.pi], [0.5, 0.0, 0.0]],  # 0.5 apart: margin 0.2 to d_min, moving apart
@@ -187,7 +197,7 @@ def test_selection_rule():
         ]
     )
     actions = np.tile([[0.3, 0.0]], (6, 2, 1))
-    data, counts = select_runtime_pairs(states, actions, m, model, cfg)
+    data, counts = select_runtime_pairs(states, actions, m.zone, model, cfg)
     assert sorted(data.group.tolist()) == [0, 5]
     assert counts["selected"] == 2 and counts["near"] == 4
 
@@ -212,3 +222,114 @@ def test_toy_disk_with_single_integrator():
     inside = np.linalg.norm(grid, axis=1) < 0.8
     assert false_safe < 0.05, false_safe
     assert np.mean(hv[inside] >= 0) > 0.9  # and it is not vacuous: the demonstrated disk is safe
+
+
+# -- checkpoints and the numpy-only runtime ------------------------------------------------------
+
+
+def small_checkpoint(path, m):
+    """A quickly fitted CBF for mission ``m`` (alpha linear 2, the CbfLayer default), saved."""
+    rng = np.random.default_rng(0)
+    starts = m.starts
+    states = starts + rng.normal(0.0, 0.05, (40, *starts.shape))
+    actions = rng.uniform(m.actions.low, m.actions.high, (40, m.n_agents, 2))
+    cfg = dataclasses.replace(m.learned_cbf, hidden=(8,), epochs=5)
+    dem = expert_pairs(states, actions, cfg.lookahead_m)
+    fit = fit_barrier(dem.z, dem.zdot, cfg, lambda h: 2.0 * h)
+    save_checkpoint(
+        str(path),
+        fit.model_numpy(),
+        mission_name=m.name,
+        zone=m.zone,
+        cfg=cfg,
+        alpha=("linear", 2.0),
+        dem=dem,
+        rl=PairData(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, int)),
+        z_layer=fit.sets.z_layer,
+        report={"L_h": float("inf"), "derivative_condition_frac": float("nan"), "ok": True},
+        refits=[{"fit": 0, "pairs_dem": len(dem.z)}],
+        heldout_states=states[:5],
+        train_states=states[5:],
+    )
+    return fit
+
+
+def test_a_checkpoint_reads_back_the_network_the_data_and_the_report(tmp_path):
+    m = make_mission("connectivity")
+    fit = small_checkpoint(tmp_path / "cbf.pt", m)
+    ck = load_checkpoint(str(tmp_path / "cbf.pt"))
+    z = np.random.default_rng(1).normal(0.0, 1.0, (50, 2))
+    for got, want in zip(ck.model_numpy()(z), fit.model_numpy()(z)):
+        np.testing.assert_array_equal(got, want)
+    assert (ck.min_separation_m, ck.max_separation_m) == (0.3, 1.5)
+    assert ck.alpha == ("linear", 2.0) and ck.mission == m.name
+    assert ck.report["L_h"] == float("inf") and np.isnan(ck.report["derivative_condition_frac"])
+    np.testing.assert_array_equal(ck.z_layer, fit.sets.z_layer)
+    np.testing.assert_array_equal(ck.dem.z, fit.sets.z_exp)
+    # A refit starts from the checkpoint's weights exactly.
+    net = BarrierNet(2, ck.model_numpy().hidden, 1.0)
+    net.load_numpy(ck.model_numpy())
+    np.testing.assert_array_equal(net.to_numpy()(z)[0], ck.model_numpy()(z)[0])
+
+
+def test_a_format_1_torch_checkpoint_is_refused_with_the_fix(tmp_path):
+    old = tmp_path / "cbf.pt"
+    torch.save({"format_version": 1, "state_dict": {}}, old)
+    with pytest.raises(DataError, match="checkpoint format 1 .a torch file.*'flightlab cbf fit'"):
+        load_checkpoint(str(old))
+
+
+#: Flies ``argv`` with the CLI (or, with no argv, evaluates the learned barrier alone) and prints
+#: which of torch and scipy were imported.
+_PROBE = """
+import json, sys
+from flightlab.cli import main
+from flightlab.mission import load_mission
+argv = json.loads(sys.argv[1])
+if argv:
+    code = main(argv)
+else:
+    from safety.learned import LearnedBarriers
+    from safety.learned_checkpoint import load_checkpoint
+    m = load_mission(sys.argv[2])
+    ck = load_checkpoint(sys.argv[3])
+    h, dh = LearnedBarriers(m.zone, ck.model_numpy(), ck.lookahead_m).evaluate(m.starts)
+    code = 0 if dh.shape == (len(h), m.n_agents, 3) else 1
+print(json.dumps({"code": code, "heavy": [k for k in ("torch", "scipy") if k in sys.modules]}))
+"""
+
+
+def _probe(tmp_path, *args):
+    env = dict(
+        os.environ, PYTHONPATH=os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])
+    )
+    env["HOME"] = str(tmp_path / "home")
+    out = subprocess.run(
+        [sys.executable, "-c", _PROBE, json.dumps(args[0]), *args[1:]],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=tmp_path,
+        timeout=120,
+    )
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_a_flight_with_a_learned_cbf_runs_on_numpy_alone(tmp_path):
+    m = make_mission("connectivity")
+    small_checkpoint(tmp_path / "cbf.pt", m)
+    data = mission_data("connectivity")
+    data["episodes"] = {"count": 1, "max_steps": 20}
+    data["safety"] = {
+        "chain": [{"layer": "cbf", "barrier": "learned", "checkpoint": str(tmp_path / "cbf.pt")}]
+    }
+    path = tmp_path / "m.yaml"
+    path.write_text(yaml.safe_dump(data))
+    # The runtime barrier: the checkpoint read and the rows evaluated with numpy alone.
+    got = _probe(tmp_path, [], str(path), str(tmp_path / "cbf.pt"))
+    assert got == {"code": 0, "heavy": []}
+    # A whole flight: no torch (scipy comes in with the QP solver, osqp and scipy.sparse).
+    argv = ["fly", str(path), "--policy", "random", "--run-dir", str(tmp_path / "run")]
+    got = _probe(tmp_path, argv + ["--quiet", "--rerun", "off"])
+    assert got["code"] in (0, 3) and "torch" not in got["heavy"], got

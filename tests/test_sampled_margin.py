@@ -15,10 +15,11 @@ import pytest
 
 from drivers.sim import SimPlant
 from flightlab.clock import ManualClock
-from flightlab.mission import CbfLayer, Episodes, load_mission
+from flightlab.mission import Episodes, load_mission
 from flightlab.policies import make_policy
 from flightlab.records import load_records
 from flightlab.runner import run_flight
+from flightlab.settings.safety import CbfLayer
 from safety.barriers import LookaheadBarriers, sampled_data_margin
 from safety.chain import select_chain
 from tests.conftest import MISSIONS, ROOT
@@ -44,7 +45,7 @@ def lowest_h(mission, policy, run_dir):
     plant = SimPlant.from_mission(mission, clock=clock)
     run_flight(mission, plant, make_policy(mission, policy), run_dir, clock=clock)
     (layer,) = [s for s in mission.safety.chain if isinstance(s, CbfLayer)]
-    barrier = LookaheadBarriers(mission, layer.lookahead_m)
+    barrier = LookaheadBarriers(mission.zone, layer.lookahead_m)
     return min(float(barrier.evaluate(s)[0].min()) for s in load_records(run_dir).state)
 
 
@@ -83,11 +84,11 @@ def test_the_margin_follows_the_derivation():
     m = load_mission(ROOT / "missions/connectivity.yaml")  # v <= 0.5 m/s, |omega| <= 1.5 rad/s
     ahead, dt = 0.05, 0.05
     s_max = np.hypot(0.5, ahead * 1.5)
-    nu = sampled_data_margin(m, ahead)
+    nu = sampled_data_margin(m.zone, m.actions, m.dt_s, ahead)
     assert nu["obstacle"] == pytest.approx(1.5 * s_max * dt / 2)
     assert nu["collision"] == pytest.approx(2 * 1.5 * s_max * dt / 2)
     r_min = 1.5 - 2 * ahead - 4 * s_max * dt
     assert nu["connectivity"] == pytest.approx((3.0 * s_max + 4 * s_max**2 / r_min) * dt / 2)
     # a delay adds its own drift: nu = a (dt / 2 + delay)
-    delayed = sampled_data_margin(m, ahead, delay_s=0.1)
+    delayed = sampled_data_margin(m.zone, m.actions, m.dt_s, ahead, delay_s=0.1)
     assert delayed["boundary"] == pytest.approx(1.5 * s_max * (dt / 2 + 0.1))

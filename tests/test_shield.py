@@ -11,7 +11,7 @@ from tests.conftest import make_mission
 
 
 def shield_for(m, **kw):
-    return PredictiveShield(SafeZone(m), m.actions.low, m.actions.high, m.dt_s, **kw)
+    return PredictiveShield(SafeZone(m.zone), m.actions.low, m.actions.high, m.dt_s, **kw)
 
 
 # Agent 0 just outside obstacle 0's keep-out radius (0.35 m) and heading straight at it.
@@ -32,7 +32,7 @@ def test_unsafe_action_is_resampled_into_a_safe_one():
     out = shield.filter(NEAR, action)
     assert out.reason == "resampled" and out.details["tries"] >= 1
     # Independent rollout of the chosen action: safe for the whole horizon.
-    x, zone = NEAR.copy(), SafeZone(m)
+    x, zone = NEAR.copy(), SafeZone(m.zone)
     for _ in range(10):
         x = dynamics.step(x, out.action, m.dt_s)
         assert zone.is_safe(x)
@@ -50,7 +50,7 @@ def test_no_safe_candidate_falls_back_to_stop():
 def test_recovery_from_a_violation_is_not_blocked():
     m = make_mission("obstacles")
     inside = np.array([[-0.85, 0.4, np.pi], [-1.0, -0.4, 0.0]])  # 0.25 m from the centre: too close
-    assert not SafeZone(m).is_safe(inside)
+    assert not SafeZone(m.zone).is_safe(inside)
     shield = shield_for(m, noise_std=0.0, max_tries=1)
     away = np.array([[0.3, 0.0], [0.0, 0.0]])  # moving away only improves the margin
     assert shield.filter(inside, away).reason == "pass"

@@ -7,8 +7,8 @@ import numpy as np
 from drivers import backend_names, create_plant
 from drivers.sim import SimPlant
 from flightlab.clock import ManualClock
-from flightlab.mission import Sim
 from flightlab.plant import Plant, flight
+from flightlab.settings.plant import Sim
 from tests.conftest import make_mission
 from tests.plant_contract import PlantContract
 

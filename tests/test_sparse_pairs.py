@@ -39,8 +39,8 @@ MISSIONS = {
 
 def filters(m, gain=1.0, alpha=None):
     """The dense and the sparse filter of one mission, as the chain builds them."""
-    b = LookaheadBarriers(m, 0.05)
-    nu = sampled_data_margin(m, 0.05)
+    b = LookaheadBarriers(m.zone, 0.05)
+    nu = sampled_data_margin(m.zone, m.actions, m.dt_s, 0.05)
     margin = np.array([nu[k] for k in b.kinds])
     alpha = alpha or class_k("linear", 2.0)
     args = (m.actions.low, m.actions.high, alpha, 100.0, gain, 0.05, margin)
@@ -193,7 +193,7 @@ def test_sparse_filter_equals_dense_along_a_flight(monkeypatch):
 @pytest.mark.parametrize("name", MISSIONS)
 def test_sparse_shield_accepts_what_the_dense_shield_accepts(name):
     m = mission_from_data(MISSIONS[name]())
-    zone = SafeZone(m)
+    zone = SafeZone(m.zone)
     shields = [
         PredictiveShield(zone, m.actions.low, m.actions.high, m.dt_s, 10, sparse=sparse)
         for sparse in (False, True)
@@ -254,7 +254,7 @@ def test_the_chain_flies_sparse_by_default_and_dense_on_request():
 
 def test_rows_of_one_barrier_evaluated_sparsely_equal_the_dense_rows():
     m = mission_from_data(ring_with_connectivity(6))
-    b = LookaheadBarriers(m, 0.07)
+    b = LookaheadBarriers(m.zone, 0.07)
     rng = np.random.default_rng(9)
     x = m.starts + rng.normal(0.0, 0.2, m.starts.shape)
     h, dh = b.evaluate(x)
@@ -282,7 +282,7 @@ def test_a_non_finite_state_is_checked_over_every_pair():
     data = ring_data(4)
     data["constraints"]["boundary"] = None  # collision only: a NaN agent has no other margin
     m = mission_from_data(data)
-    zone = SafeZone(m)
+    zone = SafeZone(m.zone)
     x = m.starts.copy()
     x[1, 0] = np.nan
     out = [

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from flightlab.mission import TD3Config
 from flightlab.reward import reward
+from flightlab.settings.learning import TD3Config
 from flightlab.td3 import TD3, Batch, ReplayBuffer, TwinCritic, from_action, to_action
 from tests.conftest import make_mission
 

@@ -72,7 +72,7 @@ def full_demo_obs(m):
 
 
 def test_bc_weights_order_and_off():
-    from flightlab.mission import TD3Config
+    from flightlab.settings.learning import TD3Config
     from flightlab.train import bc_weights
 
     assert bc_weights(TD3Config()) is None
@@ -251,7 +251,7 @@ def test_training_starts_are_perturbed_inside_every_barrier(tmp_path):
     np.testing.assert_array_equal(starts[:, :, 2], np.broadcast_to(m.starts[:, 2], (64, 2)))
     learned = chains[0].layers[0].barrier
     for s in starts:
-        assert LookaheadBarriers(m).evaluate(s)[0].min() >= 0.0
+        assert LookaheadBarriers(m.zone).evaluate(s)[0].min() >= 0.0
         assert learned.evaluate(s)[0].min() >= 0.0
     # Without noise, the mission's own starts.
     np.testing.assert_array_equal(

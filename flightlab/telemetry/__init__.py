@@ -66,7 +66,7 @@ def barrier_for(mission: Mission, chain: SafetyChain | None) -> tuple[Barrier, s
         barrier = getattr(layer, "barrier", None)
         if barrier is not None:
             return barrier, f"h of the barrier of layer {name!r} ({type(barrier).__name__})"
-    return LookaheadBarriers(mission, 0.0), "h of the safe zone Z (no CBF layer in the chain)"
+    return LookaheadBarriers(mission.zone, 0.0), "h of the safe zone Z (no CBF layer in the chain)"
 
 
 def check_target(target: RerunTarget) -> None:

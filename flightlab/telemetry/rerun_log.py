@@ -992,7 +992,7 @@ class RerunTrainingLog(_Closing):
         import contourpy
         import matplotlib
 
-        from safety.learned import load_checkpoint
+        from safety.learned_checkpoint import load_checkpoint
 
         ck = load_checkpoint(str(checkpoint))
         e, g = self.extent_m, self.GRID
