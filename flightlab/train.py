@@ -38,10 +38,12 @@ import torch
 from drivers import create_vec_sim
 from flightlab import signals
 from flightlab.errors import ConfigError, DataError
-from flightlab.learned_policy import CHECKPOINT_VERSION, load_training_checkpoint
-from flightlab.mission import CbfLayer, Mission, ShieldLayer, TD3Config
+from flightlab.learned_policy import CHECKPOINT_VERSION, load_training_checkpoint, torch_save_atomic
+from flightlab.mission import Mission
 from flightlab.records import write_json_atomic
 from flightlab.rollout import BatchRollout, Step
+from flightlab.settings.learning import TD3Config
+from flightlab.settings.safety import CbfLayer, ShieldLayer
 from flightlab.task import Task
 from flightlab.td3 import TD3, ExplorationNoise, ReplayBuffer, from_action, to_action
 from flightlab.telemetry import NullTrainingTelemetry, TrainingTelemetry
@@ -49,7 +51,6 @@ from flightlab.transitions import add_transitions
 from safety.chain import ARMS, build_chain, select_chain
 from safety.constraints import CONSTRAINT_TYPES
 from safety.layers import SafetyChain
-from safety.learned import torch_save_atomic
 
 
 def arm_mission(mission: Mission, arm: str, cbf_checkpoint: Path | None) -> Mission:
@@ -370,7 +371,7 @@ class Trainer:
         self.telemetry.episodes(self.episodes)  # a resumed run's earlier episodes
         if self.arm != "rl":
             self.telemetry.barrier(self.refits, self.cbf_path)
-        from safety.learned import RuntimeWindow
+        from safety.learned_aggregate import RuntimeWindow
 
         self.window = RuntimeWindow(self.base.learned_cbf.window)
         if self.window_init is not None:
@@ -450,7 +451,7 @@ class Trainer:
 
     def _refit(self, dest: Path) -> None:
         from flightlab import cbf
-        from safety.learned import load_checkpoint
+        from safety.learned_checkpoint import load_checkpoint
 
         result = cbf.refit(
             load_checkpoint(str(self.cbf_path)), self.base, self.window.states, self.window.actions

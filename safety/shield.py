@@ -27,7 +27,7 @@ one evaluation. Environment ``e`` draws its candidates from its own stream, seed
 
 Example::
 
-    shield = PredictiveShield(SafeZone(mission), low, high, mission.dt_s, horizon=10)
+    shield = PredictiveShield(SafeZone(mission.zone), low, high, mission.dt_s, horizon=10)
     out = shield.filter(state, cbf_action)
     out.reason, out.details["tries"]      # "pass" | "resampled" | "fallback_stop"
 """

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from flightlab.mission import TD3Config
 from flightlab.reward import reward
+from flightlab.settings.learning import TD3Config
 from flightlab.td3 import (
     TD3,
     Batch,

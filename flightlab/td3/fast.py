@@ -27,7 +27,7 @@ import torch
 from torch import nn
 
 from flightlab.errors import ConfigError
-from flightlab.mission import TD3Config
+from flightlab.settings.learning import TD3Config
 from flightlab.td3.buffer import Batch
 from flightlab.td3.gradients import (
     actor_forward,

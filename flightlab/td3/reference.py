@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from flightlab.mission import TD3Config
+from flightlab.settings.learning import TD3Config
 from flightlab.td3.buffer import Batch
 
 
