@@ -29,7 +29,7 @@ from flightlab.policies import make_policy
 from flightlab.records import load_records
 from flightlab.runner import run_flight
 from flightlab.telemetry import RerunTarget, barrier_for, open_flight_telemetry
-from flightlab.telemetry.rerun_log import link_colors
+from flightlab.telemetry.scene import link_colors
 from safety.chain import build_chain
 from tests.conftest import ROOT, make_mission, mission_data
 from tests.test_train import TINY
@@ -431,7 +431,7 @@ def test_serve_flight_prints_the_url_and_completes(tmp_path, capsys):
 
 @pytest.mark.filterwarnings("ignore:RRD file has no footer")  # the viewer's own file
 def test_connect_streams_to_a_running_viewer_and_saves(tmp_path):
-    from flightlab.telemetry.rerun_log import free_port
+    from flightlab.telemetry.sinks import free_port
 
     port = free_port("127.0.0.1")
     proxy_file = tmp_path / "viewer.rrd"
@@ -492,7 +492,7 @@ BAD_RERUN = [
 
 @pytest.mark.parametrize("extra, words", BAD_RERUN, ids=[w for _, w in BAD_RERUN])
 def test_bad_rerun_arguments_are_one_line_and_exit_2(extra, words, tmp_path, capsys):
-    from flightlab.telemetry.rerun_log import free_port
+    from flightlab.telemetry.sinks import free_port
 
     extra = [x.replace("{free}", str(free_port("127.0.0.1"))) for x in extra]
     runs = tmp_path / "runs"

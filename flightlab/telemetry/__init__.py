@@ -4,7 +4,9 @@ The control loop knows only the small interface here: once per tick it hands a
 :class:`TickFrame` (what it already has: the observation, the proposed and executed actions, each
 layer's reason code, the tick's compute time) to :meth:`FlightTelemetry.tick`, and every event
 (take-off, watchdog trips, landing, ...) to :meth:`FlightTelemetry.event`. Rerun itself is imported
-only by :mod:`flightlab.telemetry.rerun_log`, and only when telemetry is on; ``--rerun off`` uses
+only by the modules that implement the recordings (:mod:`~flightlab.telemetry.sinks`,
+:mod:`~flightlab.telemetry.scene`, :mod:`~flightlab.telemetry.flight_log`,
+:mod:`~flightlab.telemetry.training_log`), and only when telemetry is on; ``--rerun off`` uses
 :class:`NullTelemetry`, which costs one method call per tick.
 
 Where the recording goes is a :class:`RerunTarget`: ``save`` (an ``.rrd`` file), ``serve`` (the
@@ -75,7 +77,7 @@ def check_target(target: RerunTarget) -> None:
     is flown or written. Blocks for at most about a second (``connect`` asks the viewer)."""
     if target.mode == "off":
         return
-    from flightlab.telemetry.rerun_log import check_target as check
+    from flightlab.telemetry.sinks import check_target as check
 
     check(target)
 
@@ -102,7 +104,7 @@ def open_flight_telemetry(
     """
     if target.mode == "off":
         return NullTelemetry()
-    from flightlab.telemetry.rerun_log import RerunFlightLog
+    from flightlab.telemetry.flight_log import RerunFlightLog
 
     return RerunFlightLog.open(
         target,
@@ -125,6 +127,6 @@ def open_training_telemetry(
     """Open a training run's recording (per-episode metrics, learned h per refit)."""
     if target.mode == "off":
         return NullTrainingTelemetry()
-    from flightlab.telemetry.rerun_log import RerunTrainingLog
+    from flightlab.telemetry.training_log import RerunTrainingLog
 
     return RerunTrainingLog.open(target, Path(path), mission, announce=announce)

@@ -1,7 +1,7 @@
 """The telemetry interface the loop and the trainer call: frames, targets, protocols, null objects.
 
-:mod:`flightlab.telemetry` re-exports everything here; :mod:`flightlab.telemetry.rerun_log`
-implements the protocols with rerun. This module imports neither rerun nor any other part of
+:mod:`flightlab.telemetry` re-exports everything here; :mod:`flightlab.telemetry.flight_log` and
+:mod:`flightlab.telemetry.training_log` implement the protocols with rerun. This module imports neither rerun nor any other part of
 flightlab's telemetry, so the implementation can import it without a cycle.
 """
 
