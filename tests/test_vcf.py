@@ -14,7 +14,8 @@ import struct
 import numpy as np
 import pytest
 
-from drivers.vcf import (
+from drivers.vcf import SupervisorState, VcfFaults, VirtualCrazyflie
+from drivers.vcf.crtp import (
     PORT_GENERIC,
     PORT_HL,
     PORT_LINK,
@@ -23,9 +24,7 @@ from drivers.vcf import (
     PORT_PARAM,
     PORT_PLATFORM,
     PORT_SUPERVISOR,
-    SupervisorState,
-    VcfFaults,
-    VirtualCrazyflie,
+    is_stream,
 )
 from flightlab import dynamics
 
@@ -327,10 +326,10 @@ def test_params_read_write_and_read_only():
 def test_only_high_rate_streams_are_subject_to_loss():
     stream_in = [hover(0, 0, 0, 0.5), pk(PORT_LINK, 0, b"x"), pk(PORT_LOCALIZATION, 0)]
     spared_in = [takeoff(0.5, 1), arm(), notify_stop(0), pk(PORT_LOG, 1), pk(PORT_PARAM, 1)]
-    assert all(VirtualCrazyflie.is_stream(p[0], outgoing=False) for p in stream_in)
-    assert not any(VirtualCrazyflie.is_stream(p[0], outgoing=False) for p in spared_in)
-    assert VirtualCrazyflie.is_stream(pk(PORT_LOG, 2)[0], outgoing=True)
-    assert not VirtualCrazyflie.is_stream(pk(PORT_LOG, 0)[0], outgoing=True)
+    assert all(is_stream(p[0], outgoing=False) for p in stream_in)
+    assert not any(is_stream(p[0], outgoing=False) for p in spared_in)
+    assert is_stream(pk(PORT_LOG, 2)[0], outgoing=True)
+    assert not is_stream(pk(PORT_LOG, 0)[0], outgoing=True)
 
 
 def test_external_position_and_pose_are_kept_and_logged():

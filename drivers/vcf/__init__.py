@@ -1,0 +1,78 @@
+"""The virtual Crazyflie: vehicles that speak CRTP over UDP, for flying the real cflib in tests.
+
+Each :class:`VirtualCrazyflie` is one vehicle: our own implementation of the parts of the
+Crazyflie firmware's radio protocol (CRTP) that cflib uses, and of the firmware behaviour that
+matters to a flight backend. :class:`VcfServer` puts N of them on UDP sockets of 127.0.0.1, one
+CRTP packet per datagram (the wire format of cflib's ``udp://`` driver: a header byte
+``port << 4 | channel`` and up to 30 bytes of payload), and runs them in one thread.
+
+What a vehicle answers:
+
+=====================  ========================================================================
+CRTP port (channel)    behaviour
+=====================  ========================================================================
+link 15 (0, 1, 3)      echo (cflib's 100 ms pings), source (the "Bitcraze Crazyflie" banner that
+                       makes cflib ask for the protocol version), null packets (scan probes)
+platform 13 (0, 1)     protocol version (12 by default: supervisor port, v2 TOCs), legacy arming
+log 5 (0, 1, 2)        TOC v2 (info, items), reset, block create/append (v2), start/stop/delete;
+                       blocks stream on channel 2 at their requested periods (10 ms units);
+                       the Kalman variances converge within ~0.1 s of an estimator reset
+param 2 (0, 1, 2)      TOC v2, reads, writes (echoed back, as the firmware does)
+mem 4 (0)              zero memories
+commander 3            legacy roll/pitch/yawrate/thrust: thrust 0 stops the motors (cflib's
+                       ``close_link`` sends it); anything else is ignored
+generic 7 (0, 1)       stop, hover (body vx/vy, yaw rate deg/s, z), world velocity, position
+                       (and the legacy hover/velocity types with their negated yaw rate);
+                       notify-setpoint-stop on the meta channel
+high-level 8 (0)       take-off, land (``*_2`` layouts), go-to (both layouts), stop, group mask
+supervisor 9 (0, 1)    state bitfield, arming, crash recovery, emergency stop and its keepalive
+localization 6 (0, 1)  external position and pose (kept, logged as ``locSrv.*``), the legacy
+                       emergency stop and keepalive of protocol versions below 12
+=====================  ========================================================================
+
+Firmware behaviour modelled (after the firmware's supervisor and commander): the supervisor's
+states (pre-flight, ready to fly = armed, flying, warning level-out, landed, locked); the setpoint
+watchdog (a flying vehicle whose setpoint is older than 0.5 s levels out, older than 2 s locks its
+motors until a reboot); setpoint priorities (a streamed setpoint overrides the high-level
+commander and disables it; ``notify_setpoint_stop`` relaxes the priority and ages the last
+setpoint so that it expires after ``remain_valid_ms``, so a high-level land must follow at once);
+disarming while the supervisor still counts the vehicle as flying (2 s after the motors went to
+idle) locks it; an emergency stop, or a keepalive that stops after it was started (1 s), locks
+until a reboot; the battery drains while the motors run.
+
+Motion integrates the same unicycle model as the simulated plant
+(:func:`flightlab.dynamics.step_reference`, the exact arc): a hover setpoint ``(vx, 0, yaw rate,
+z)`` is the unicycle ``(v, omega) = (vx, radians(yaw rate))``, held from its arrival until the
+next one. The state is evaluated exactly at any instant, so logged states are the true state at
+their timestamps. High-level trajectories are smooth straight-line moves tracked perfectly.
+
+Fault knobs (:class:`VcfFaults`, times in seconds after the vehicle first took off): packet loss on
+the high-rate streams, one-way latency, dying (power off: silence, motors off, socket closed),
+stopping answering (the downlink goes silent, the vehicle still obeys), a lock (as after a crash),
+a silent peer (never answers), no positioning system, and the battery.
+
+Use in a test (ports are always picked by the OS)::
+
+    with VcfServer([VirtualCrazyflie("cf1"), VirtualCrazyflie("cf2")]) as vcf:
+        uris = vcf.uris        # ["udp://127.0.0.1:40123", "udp://127.0.0.1:40124"]
+        ...                    # fly cflib against them
+
+or from a shell: ``flightlab vcf --count 2 --port 0``.
+
+The package, one job a module: :mod:`drivers.vcf.crtp` (the protocol's numbers and packet
+helpers), :mod:`drivers.vcf.firmware` (the firmware model), :mod:`drivers.vcf.vehicle` (the CRTP
+services of one vehicle), :mod:`drivers.vcf.server` (UDP, the serving thread, the link faults).
+"""
+
+from drivers.vcf.firmware import SupervisorState, VcfFaults
+from drivers.vcf.server import VcfServer, serve_until_interrupted
+from drivers.vcf.vehicle import VirtualCrazyflie, vehicles_for
+
+__all__ = [
+    "SupervisorState",
+    "VcfFaults",
+    "VcfServer",
+    "VirtualCrazyflie",
+    "serve_until_interrupted",
+    "vehicles_for",
+]

@@ -1,0 +1,589 @@
+"""The firmware behaviour of one virtual Crazyflie, without the radio protocol: the supervisor's
+states and the setpoint watchdog, setpoint priorities, high-level trajectories, the motion, the
+battery, the estimator's convergence, the parameters and log variables, and the fault knobs.
+
+:class:`drivers.vcf.vehicle.VirtualCrazyflie` puts the CRTP services on top; see
+:mod:`drivers.vcf` for what is modelled and why.
+
+Example::
+
+    fw = Firmware("cf1", auto_arm=True)
+    fw.run(0.0)                     # the supervisor: pre-flight checks passed, auto-armed: READY
+    fw.stream_setpoint(0.0, "hover", (0.3, 0.0, 0.0, 0.5))
+    fw.run(0.01)                    # the motors follow the setpoint from here
+    fw.run(0.5)
+    fw.pose                         # (0.147, 0.0, 0.48..., 0.0); fw.state is FLYING
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+from drivers.vcf.crtp import PARAM_READ_ONLY, PARAM_TYPES
+from flightlab import dynamics
+
+#: Setpoint watchdog of the firmware's commander: level out, then lock the motors, s.
+WDT_LEVEL_OUT_S = 0.5
+WDT_SHUTDOWN_S = 2.0
+#: The firmware keeps calling a vehicle "flying" this long after its motors went to idle, s.
+IS_FLYING_HYSTERESIS_S = 2.0
+#: Emergency-stop keepalive timeout, s (once the first keepalive arrived).
+ESTOP_WATCHDOG_S = 1.0
+#: How often the supervisor runs, s.
+SUPERVISOR_PERIOD_S = 0.01
+#: Time constant of the height tracking of hover setpoints, s.
+HEIGHT_TAU_S = 0.15
+#: Time constant of the estimator's convergence after a reset (the variance decays), s.
+ESTIMATOR_TAU_S = 0.02
+#: Gravity, m/s^2 (a vehicle whose motors stop in the air falls).
+GRAVITY = 9.81
+#: The banner of the link service's source channel (cflib asks for the protocol version on it).
+
+
+class SupervisorState(enum.Enum):
+    """The firmware supervisor's states (reset and free fall are passed through in one tick)."""
+
+    PREFLIGHT = "pre-flight checks passed"
+    READY = "ready to fly"
+    FLYING = "flying"
+    LEVEL_OUT = "warning, level out"
+    LANDED = "landed"
+    LOCKED = "locked"
+
+
+_MOTORS_ALLOWED = (
+    SupervisorState.READY,
+    SupervisorState.FLYING,
+    SupervisorState.LEVEL_OUT,
+    SupervisorState.LANDED,
+)
+_IN_FLIGHT = (SupervisorState.FLYING, SupervisorState.LEVEL_OUT)
+
+# Commander priorities: the high-level commander has the lowest, streamed setpoints more.
+_PRIO_DISABLE, _PRIO_HL, _PRIO_CRTP = 0, 1, 2
+
+
+@dataclass
+class VcfFaults:
+    """Fault knobs of one virtual Crazyflie. Times are seconds after it first took off."""
+
+    #: Probability that a packet of a high-rate stream is lost: streamed setpoints and external
+    #: poses coming in, log data and link echoes going out. Connection set-up (TOC, params,
+    #: platform), high-level and supervisor commands are spared: cflib's UDP driver never
+    #: resends, so one lost set-up reply would stall the connect (the radio driver resends).
+    loss: float = 0.0
+    #: One-way latency added to every packet in both directions, s.
+    latency_s: float = 0.0
+    #: Power off at this time: no more packets either way, motors off (it falls), socket closed.
+    die_at_s: float | None = None
+    #: The downlink goes silent at this time; the vehicle still receives and obeys.
+    silent_at_s: float | None = None
+    #: The supervisor locks at this time (as after a crash: tumbled, motors off).
+    lock_at_s: float | None = None
+    #: Never answer anything (a bound but silent peer).
+    mute: bool = False
+    #: No positioning system: the estimator's position variance grows without bound.
+    no_positioning: bool = False
+    #: Battery voltage at power-on, V, and its drain while the motors run, V/s.
+    battery_start_v: float = 4.15
+    battery_drain_v_per_s: float = 0.001
+    #: Seed of the loss draws.
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.loss < 1.0:
+            raise ValueError(f"loss must be in [0, 1), got {self.loss}")
+        if self.latency_s < 0.0:
+            raise ValueError(f"latency_s must be >= 0, got {self.latency_s}")
+
+
+@dataclass(frozen=True)
+class _Setpoint:
+    """The commander's current setpoint: its kind, values, arrival time and priority."""
+
+    kind: str  # "null", "hover", "velocity", "position", "hl"
+    values: tuple[float, ...] = ()
+    stamp_s: float = -math.inf
+    priority: int = _PRIO_DISABLE
+
+
+@dataclass
+class _Trajectory:
+    """A high-level commander move: straight line with a smooth (cubic) time profile."""
+
+    kind: str  # "takeoff", "goto", "land"
+    start: tuple[float, float, float, float]  # x, y, z, yaw
+    end: tuple[float, float, float, float]
+    t0_s: float
+    duration_s: float
+
+    def at(self, t_s: float) -> tuple[float, float, float, float]:
+        if self.duration_s <= 0.0:
+            return self.end
+        tau = min(max((t_s - self.t0_s) / self.duration_s, 0.0), 1.0)
+        s = tau * tau * (3.0 - 2.0 * tau)
+        x0, y0, z0, yaw0 = self.start
+        x1, y1, z1, yaw1 = self.end
+        dyaw = float(dynamics.wrap_angle(yaw1 - yaw0))
+        return (
+            x0 + s * (x1 - x0),
+            y0 + s * (y1 - y0),
+            z0 + s * (z1 - z0),
+            float(dynamics.wrap_angle(yaw0 + s * dyaw)),
+        )
+
+    def finished(self, t_s: float) -> bool:
+        return t_s >= self.t0_s + self.duration_s
+
+
+class Firmware:
+    """One vehicle's firmware model, driven with a time ``now`` (s, monotonic) by its owner.
+
+    ``start`` is the pose on the floor at power-on ``(x_m, y_m, yaw_rad)``. ``auto_arm`` arms the
+    vehicle by itself after the pre-flight checks (as brushed Crazyflie 2.x firmware does); off,
+    arming must be requested. ``landed_hysteresis_s`` is the firmware's 2 s before a vehicle with
+    idle motors is no longer "flying"; tests may shorten it.
+    """
+
+    def __init__(
+        self,
+        name: str = "vcf",
+        start: Sequence[float] = (0.0, 0.0, 0.0),
+        faults: VcfFaults | None = None,
+        *,
+        auto_arm: bool = False,
+        landed_hysteresis_s: float = IS_FLYING_HYSTERESIS_S,
+    ) -> None:
+        self.name = name
+        self.faults = faults or VcfFaults()
+        self.auto_arm = bool(auto_arm)
+        self.landed_hysteresis_s = float(landed_hysteresis_s)
+        #: The pose on the floor at power-on ``(x_m, y_m, yaw_rad)``.
+        self.start_pose = (float(start[0]), float(start[1]), float(start[2]))
+        #: The parameters: ``[group, name, type code | access flag, format, value, default]``.
+        self._params = self._build_params()
+        self.reboot(0.0)
+
+    # -- power ------------------------------------------------------------------------------
+    def reboot(self, now: float) -> None:
+        """Power-cycle: back on the floor at the start pose, unlocked, battery as configured."""
+        self.boot_s = now
+        x, y, yaw = self.start_pose
+        self._pose = [x, y, float(dynamics.wrap_angle(yaw))]
+        self._z = 0.0
+        self._t_ref = now
+        self._motion: tuple = ("rest",)
+        self._state = SupervisorState.PREFLIGHT
+        self._armed = self.auto_arm
+        self._tumbled = False
+        self._crashed = False
+        self._estop = False
+        self._estop_keepalive_s: float | None = None
+        self._sp = _Setpoint("null", (), now, _PRIO_DISABLE)
+        self._hl: _Trajectory | None = None
+        self._hl_mode = "idle"  # "idle" (motors off), "flying", "disabled"
+        self.hl_group_mask = 0
+        self._last_thrust_s = -math.inf
+        self._motor_s = 0.0
+        self._first_flight_s: float | None = None
+        self._dead = False
+        self._next_supervisor_s = now
+        self._ext_pose = [math.nan] * 7
+        self._estimator_reset_s = now
+        self._console: list[str] = []
+        for p in self._params:
+            p[4] = p[5]  # back to the default value
+
+    # -- the firmware's tables ------------------------------------------------------------------
+    def log_variables(self) -> list[tuple[str, str, int, Callable[[], float]]]:
+        """What the firmware logs: ``(group, name, log type code, getter of the value now)``."""
+        s = self
+        table: list[tuple[str, str, int, Callable[[], float]]] = [
+            ("stateEstimate", "x", 7, lambda: s._pose[0]),
+            ("stateEstimate", "y", 7, lambda: s._pose[1]),
+            ("stateEstimate", "z", 7, lambda: s._z),
+            ("stateEstimate", "yaw", 7, lambda: math.degrees(s._pose[2])),
+            ("stateEstimate", "roll", 7, lambda: 0.0),
+            ("stateEstimate", "pitch", 7, lambda: 0.0),
+            ("pm", "vbat", 7, lambda: s.battery_v),
+            ("kalman", "varPX", 7, lambda: s.position_variance),
+            ("kalman", "varPY", 7, lambda: s.position_variance),
+            ("kalman", "varPZ", 7, lambda: s.position_variance),
+            ("pm", "state", 4, lambda: 3.0 if s.battery_v < 3.2 else 0.0),
+            ("supervisor", "info", 2, lambda: float(s.info_bitfield)),
+            ("sys", "canfly", 1, lambda: float(s._state in _MOTORS_ALLOWED)),
+            ("sys", "isFlying", 1, lambda: float(s._state in _IN_FLIGHT)),
+            ("sys", "isTumbled", 1, lambda: float(s._tumbled)),
+            ("radio", "isConnected", 1, lambda: 1.0),
+            ("radio", "rssi", 1, lambda: 40.0),
+            ("locSrv", "x", 7, lambda: s._ext_pose[0]),
+            ("locSrv", "y", 7, lambda: s._ext_pose[1]),
+            ("locSrv", "z", 7, lambda: s._ext_pose[2]),
+            ("locSrv", "qx", 7, lambda: s._ext_pose[3]),
+            ("locSrv", "qy", 7, lambda: s._ext_pose[4]),
+            ("locSrv", "qz", 7, lambda: s._ext_pose[5]),
+            ("locSrv", "qw", 7, lambda: s._ext_pose[6]),
+        ]
+        return table
+
+    @staticmethod
+    def _build_params() -> list[list]:
+        # [group, name, type code | access flag, format, value, default]
+        rows = [
+            ("stabilizer", "estimator", 0x08, 2),
+            ("stabilizer", "controller", 0x08, 1),
+            ("stabilizer", "stop", 0x08, 0),
+            ("commander", "enHighLevel", 0x08, 1),
+            ("kalman", "resetEstimation", 0x08, 0),
+            ("supervisor", "infdmp", 0x08, 0),
+            ("pm", "lowVoltage", 0x06, 3.2),
+            ("pm", "criticalLowVoltage", 0x06, 3.0),
+            ("locSrv", "extQuatStdDev", 0x06, 0.05),
+            ("firmware", "modified", 0x08 | PARAM_READ_ONLY, 0),
+        ]
+        return [[g, n, t, PARAM_TYPES[t & 0x0F], v, v] for g, n, t, v in rows]
+
+    # -- what tests (and the protocol) may look at ------------------------------------------------------------
+    @property
+    def state(self) -> SupervisorState:
+        """The supervisor's state."""
+        return self._state
+
+    @property
+    def battery_v(self) -> float:
+        """Battery voltage now, V."""
+        f = self.faults
+        return f.battery_start_v - f.battery_drain_v_per_s * self._motor_s
+
+    @property
+    def position_variance(self) -> float:
+        """The estimator's position variance, m^2: large after a reset, settling in ~0.1 s."""
+        since = self._t_ref - self._estimator_reset_s
+        if self.faults.no_positioning:
+            return 1e-4 + 0.1 * since
+        return 1e-4 + math.exp(-since / ESTIMATOR_TAU_S)
+
+    @property
+    def motors_running(self) -> bool:
+        """True while the motors are above idle."""
+        return not self._dead and self._effective_motion()[0] not in ("off",)
+
+    @property
+    def pose(self) -> tuple[float, float, float, float]:
+        """The true pose at the last update ``(x_m, y_m, z_m, yaw_rad)``."""
+        return (self._pose[0], self._pose[1], self._z, self._pose[2])
+
+    @property
+    def param_values(self) -> dict[str, float]:
+        """Every parameter's current value, by ``group.name``."""
+        return {f"{p[0]}.{p[1]}": p[4] for p in self._params}
+
+    @property
+    def armed(self) -> bool:
+        """The supervisor's arming flag."""
+        return self._armed
+
+    @property
+    def crashed(self) -> bool:
+        """The supervisor's crashed flag (cleared by a recovery once the vehicle is upright)."""
+        return self._crashed
+
+    @property
+    def dead(self) -> bool:
+        """True after the ``die_at_s`` fault struck."""
+        return self._dead
+
+    @property
+    def info_bitfield(self) -> int:
+        """The supervisor's state bitfield (bit 0 can be armed ... bit 10 HL disabled)."""
+        st = self._state
+        bits = 0
+        if st is SupervisorState.PREFLIGHT and not self._tumbled:
+            bits |= 1 << 0
+        if self._armed:
+            bits |= 1 << 1
+        if self.auto_arm:
+            bits |= 1 << 2
+        if st in _MOTORS_ALLOWED:
+            bits |= 1 << 3
+        if st in _IN_FLIGHT:
+            bits |= 1 << 4
+        if self._tumbled:
+            bits |= 1 << 5
+        if st is SupervisorState.LOCKED:
+            bits |= 1 << 6
+        if self._crashed:
+            bits |= 1 << 7
+        if self._hl_mode == "flying":
+            bits |= 1 << 8
+        if self._hl is not None and self._hl.finished(self._t_ref):
+            bits |= 1 << 9
+        if self._hl_mode == "disabled":
+            bits |= 1 << 10
+        return bits
+
+    def since_takeoff(self, now: float) -> float | None:
+        """Seconds since the vehicle first took off (None before)."""
+        return None if self._first_flight_s is None else now - self._first_flight_s
+
+    def transmitting(self, now: float) -> bool:
+        """Whether the downlink works now (the fault knobs)."""
+        f = self.faults
+        if f.mute or self._dead:
+            return False
+        since = self.since_takeoff(now)
+        return not (f.silent_at_s is not None and since is not None and since >= f.silent_at_s)
+
+    # -- motion -------------------------------------------------------------------------------
+    def _effective_motion(self) -> tuple:
+        """What the motors do under the current state and setpoint."""
+        if self._dead or self._state not in _MOTORS_ALLOWED:
+            return ("off",)
+        if self._state is SupervisorState.LEVEL_OUT:
+            return ("level",)
+        sp = self._sp
+        if sp.kind == "hl":
+            if self._hl_mode != "flying" or self._hl is None:
+                return ("off",)
+            return ("hl", self._hl)
+        if sp.kind in ("hover", "velocity", "position"):
+            return (sp.kind, *sp.values)
+        return ("off",)
+
+    def advance(self, now: float) -> None:
+        """Integrate the current motion from the last update to ``now`` (exactly)."""
+        dt = now - self._t_ref
+        if dt <= 0.0:
+            return
+        m = self._motion
+        kind = m[0]
+        x, y, yaw = self._pose
+        if kind == "hover":
+            vx, vy, yawrate, z_sp = m[1:]
+            speed = math.hypot(vx, vy)
+            phi = math.atan2(vy, vx) if speed > 0.0 else 0.0
+            nx, ny, nth = dynamics.step_reference(x, y, yaw + phi, speed, yawrate, dt)
+            self._pose = [nx, ny, float(dynamics.wrap_angle(nth - phi))]
+            self._z = z_sp + (self._z - z_sp) * math.exp(-dt / HEIGHT_TAU_S)
+        elif kind == "velocity":
+            vx, vy, vz, yawrate = m[1:]
+            self._pose = [x + vx * dt, y + vy * dt, float(dynamics.wrap_angle(yaw + yawrate * dt))]
+            self._z = max(0.0, self._z + vz * dt)
+        elif kind == "position":
+            px, py, pz, pyaw = m[1:]
+            self._pose = [px, py, pyaw]
+            self._z = pz
+        elif kind == "hl":
+            traj: _Trajectory = m[1]
+            px, py, pz, pyaw = traj.at(now)
+            self._pose = [px, py, pyaw]
+            self._z = pz
+        elif kind == "fall":
+            z0, t0 = m[1], m[2]
+            self._z = max(0.0, z0 - 0.5 * GRAVITY * (now - t0) ** 2)
+        # "rest" and "level" hold the pose
+        if kind not in ("rest", "fall"):
+            self._motor_s += dt
+        self._t_ref = now
+
+    def _set_motion(self, now: float) -> None:
+        """Re-derive the motion after a change of state or setpoint (after advancing)."""
+        eff = self._effective_motion()
+        if eff[0] == "off":
+            if self._z > 0.0:
+                new: tuple = self._motion if self._motion[0] == "fall" else ("fall", self._z, now)
+            else:
+                new = ("rest",)
+        elif eff[0] == "level":
+            new = ("level",)
+        else:
+            new = eff
+        self._motion = new
+        if eff[0] != "off":
+            self._last_thrust_s = now
+
+    # -- the supervisor ------------------------------------------------------------------------
+    def _supervise(self, now: float) -> None:
+        """One supervisor pass: faults, the setpoint watchdog and the state machine."""
+        f = self.faults
+        since = self.since_takeoff(now)
+        if since is not None:
+            if f.die_at_s is not None and since >= f.die_at_s and not self._dead:
+                self._dead = True
+            if f.lock_at_s is not None and since >= f.lock_at_s and not self._tumbled:
+                self._tumbled = True
+                self._crashed = True
+        if self._dead:
+            return
+        # The high-level commander feeds fresh setpoints while it is not disabled.
+        if self._hl_mode != "disabled" and self._sp.priority <= _PRIO_HL and self._hl is not None:
+            self._sp = _Setpoint("hl", (), now, _PRIO_HL)
+        age = now - self._sp.stamp_s
+        warn = age > WDT_LEVEL_OUT_S
+        timeout = age > WDT_SHUTDOWN_S
+        keepalive_lost = (
+            self._estop_keepalive_s is not None and now > self._estop_keepalive_s + ESTOP_WATCHDOG_S
+        )
+        stop_param = self._param("stabilizer", "stop")[4] != 0
+        estop = self._estop or keepalive_lost or stop_param
+        flying = now - self._last_thrust_s < self.landed_hysteresis_s
+        st = self._state
+        S = SupervisorState
+        new = st
+        if st is S.PREFLIGHT:
+            if estop:
+                new = S.LOCKED
+            elif self._armed and not self._tumbled:
+                new = S.READY
+        elif st is S.READY:
+            if estop:
+                new = S.LOCKED
+            elif self._tumbled or not self._armed:
+                new = S.PREFLIGHT
+            elif flying:
+                new = S.FLYING
+        elif st in _IN_FLIGHT:
+            if timeout or self._tumbled or estop or not self._armed:
+                new = S.LOCKED
+            elif st is S.FLYING and warn:
+                new = S.LEVEL_OUT
+            elif st is S.LEVEL_OUT and not warn:
+                new = S.FLYING
+            elif st is S.FLYING and not flying:
+                new = S.LANDED
+        elif st is S.LANDED:
+            new = S.PREFLIGHT  # through the firmware's reset state, which disarms
+        if new is not st:
+            self._state = new
+            if new not in _MOTORS_ALLOWED or st is S.LANDED:
+                self._armed = False
+            if new is S.PREFLIGHT and self.auto_arm:
+                self._armed = True
+            if new is S.FLYING and self._first_flight_s is None:
+                self._first_flight_s = now
+            if new is S.LOCKED:
+                self.console("SUP: Locked, reboot required")
+
+    def _param(self, group: str, name: str) -> list:
+        for p in self._params:
+            if p[0] == group and p[1] == name:
+                return p
+        raise KeyError(f"{group}.{name}")
+
+    def _update(self, now: float) -> None:
+        """Advance the motion, run the supervisor, re-derive the motion."""
+        self.advance(now)
+        self._poll_hl(now)
+        self._supervise(now)
+        self._set_motion(now)
+
+    def run(self, now: float) -> None:
+        """Run the supervisor when due (every ``SUPERVISOR_PERIOD_S``); else only integrate."""
+        if now >= self._next_supervisor_s:
+            self._update(now)
+            self._next_supervisor_s = now + SUPERVISOR_PERIOD_S
+        else:
+            self.advance(now)
+
+    def next_due(self) -> float:
+        """The next time the supervisor runs, s."""
+        return self._next_supervisor_s
+
+    # -- the commander ------------------------------------------------------------------------
+    def stream_setpoint(self, now: float, kind: str, values: tuple[float, ...]) -> None:
+        """A streamed setpoint: highest priority among ours, disables the high-level commander."""
+        self._sp = _Setpoint(kind, values, now, _PRIO_CRTP)
+        if self._hl_mode != "disabled" and self._hl is not None:
+            self._hl_mode = "disabled"
+
+    def notify_setpoint_stop(self, now: float, remain_s: float) -> None:
+        """Relax the streamed setpoint's priority and age it so that it expires in ``remain_s``."""
+        setback = min(WDT_SHUTDOWN_S - remain_s, now - self.boot_s)
+        self._sp = _Setpoint(
+            self._sp.kind, self._sp.values, now - setback, min(self._sp.priority, _PRIO_HL)
+        )
+
+    def hl_addressed(self, group: int) -> bool:
+        """Whether a high-level command to ``group`` (0: every vehicle) is for this vehicle."""
+        return not (group and not (group & self.hl_group_mask))
+
+    def hl_stop(self, now: float) -> None:
+        """The high-level stop: the planner goes idle, the motors stop."""
+        here = self.pose
+        self._hl_mode = "idle"
+        self._hl = _Trajectory("stop", here, here, now, 0.0)
+        self._hl_take_priority(now)
+
+    def hl_fly(
+        self, now: float, kind: str, end: tuple[float, float, float, float], duration_s: float
+    ) -> None:
+        """A high-level move (``takeoff``, ``land``, ``goto``) from here to ``end`` (x, y, z, yaw)."""
+        self._hl = _Trajectory(kind, self.pose, end, now, duration_s)
+        self._hl_mode = "flying"
+        self._hl_take_priority(now)
+
+    def _hl_take_priority(self, now: float) -> None:
+        """High-level setpoints count only while no streamed setpoint holds a higher priority."""
+        if self._sp.priority <= _PRIO_HL:
+            self._sp = _Setpoint("hl", (), now, _PRIO_HL)
+
+    def _poll_hl(self, now: float) -> None:
+        if self._hl is not None and self._hl_mode == "flying" and self._hl.kind == "land":
+            if self._hl.finished(now):
+                self._hl_mode = "idle"  # landed: the planner stops the motors
+
+    # -- supervisor requests ------------------------------------------------------------------
+    def request_arming(self, do_arm: bool) -> bool:
+        """Arm or disarm; False if the supervisor refuses (arming outside pre-flight)."""
+        if do_arm == self._armed:
+            return True
+        if do_arm and not (self._state is SupervisorState.PREFLIGHT and not self._tumbled):
+            return False
+        self._armed = do_arm
+        return True
+
+    def recover(self) -> bool:
+        """Crash recovery: clears the crashed flag unless the vehicle is tumbled."""
+        if not self._crashed:
+            return True
+        if not self._tumbled:
+            self._crashed = False
+            return True
+        return False
+
+    def emergency_stop(self, now: float) -> None:
+        """The emergency stop: locks until a reboot."""
+        self._estop = True
+        self._supervise(now)
+
+    def estop_keepalive(self, now: float) -> None:
+        """An emergency-stop keepalive: from the first on, their absence for 1 s stops."""
+        self._estop_keepalive_s = now
+
+    # -- parameters, positioning, console -------------------------------------------------------
+    def set_param(self, now: float, ident: int, value: float) -> None:
+        """Write parameter ``ident`` (a write of ``kalman.resetEstimation`` resets the estimator)."""
+        p = self._params[ident]
+        p[4] = value
+        if (p[0], p[1]) == ("kalman", "resetEstimation") and p[4]:
+            self._estimator_reset_s = now
+
+    def external_position(self, xyz: tuple[float, float, float]) -> None:
+        """An external position (kept for ``locSrv.x/y/z``)."""
+        self._ext_pose[:3] = list(xyz)
+
+    def external_pose(self, pose: tuple[float, ...]) -> None:
+        """An external pose ``(x, y, z, qx, qy, qz, qw)`` (kept for ``locSrv.*``)."""
+        self._ext_pose = list(pose)
+
+    def console(self, text: str) -> None:
+        """A line for the console port (sent with the next poll)."""
+        self._console.append(text)
+
+    def take_console(self) -> list[str]:
+        """The console lines since the last call."""
+        lines, self._console = self._console, []
+        return lines
