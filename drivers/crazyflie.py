@@ -42,6 +42,9 @@ latency, conservatively. ``link_ok`` is false once cflib reports the link lost o
 for ``link_timeout_s``; ``link_quality`` is the share of the expected log packets received in the
 last second; ``locked`` is the supervisor's locked, crashed or tumbled bit.
 
+The links themselves (connect, parameters, the log block, close) are :mod:`drivers.cf_link`;
+the mapping of log timestamps onto the plant clock is :mod:`drivers.cf_timing`.
+
 Example::
 
     plant = CrazyfliePlant.from_mission(mission, uris=["radio://0/80/2M/E7E7E7E701"])
@@ -52,20 +55,15 @@ Example::
 
 from __future__ import annotations
 
-import collections
 import logging
 import math
-import os
 import threading
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
 from typing import Protocol
 
-import cflib.crtp
 import numpy as np
-from cflib.crazyflie import Crazyflie
-from cflib.crazyflie.log import LogConfig
 
+from drivers.cf_link import Fleet, Link
 from flightlab import dynamics
 from flightlab.clock import Clock, MonotonicClock
 from flightlab.errors import ConfigError, PlantError
@@ -98,21 +96,8 @@ BIT_NAMES = (
 )
 #: How long the last streamed setpoint stays valid after notify-setpoint-stop, ms.
 NOTIFY_STOP_VALID_MS = 500
-#: The estimate has settled when every position variance moved less than this (m^2) over the
-#: last ESTIMATE_WINDOW samples (10 ms apart), within ``crazyflie.estimate_timeout_s``.
-ESTIMATE_SPREAD = 1e-3
-ESTIMATE_WINDOW = 10
 #: A landed vehicle is below this height, m.
 LANDED_Z_M = 0.05
-#: Log variables of the telemetry block and the types they are fetched as.
-LOG_VARIABLES = (
-    ("stateEstimate.x", "float"),
-    ("stateEstimate.y", "float"),
-    ("stateEstimate.z", "float"),
-    ("stateEstimate.yaw", "float"),
-    ("pm.vbat", "float"),
-    ("supervisor.info", "uint16_t"),
-)
 
 
 def velocity_world_setpoint(
@@ -136,59 +121,6 @@ def describe_supervisor(info: int) -> str:
     return f"0x{info:04x} ({', '.join(words) or 'nothing set'})"
 
 
-_drivers_ready = False
-_drivers_lock = threading.Lock()
-
-
-def _init_drivers() -> None:
-    """cflib's link drivers, once per process (``init_drivers`` appends on every call)."""
-    global _drivers_ready
-    with _drivers_lock:
-        if not _drivers_ready:
-            cflib.crtp.init_drivers()
-            _drivers_ready = True
-
-
-@dataclass
-class _Link:
-    """One vehicle: its cflib object, the connection's progress and its latest telemetry.
-
-    Telemetry fields are written by cflib's receive thread and read by the plant under ``lock``.
-    """
-
-    index: int
-    name: str
-    uri: str
-    cf: Crazyflie | None = None
-    established: threading.Event = field(default_factory=threading.Event)
-    connected: threading.Event = field(default_factory=threading.Event)
-    full: threading.Event = field(default_factory=threading.Event)
-    failed: threading.Event = field(default_factory=threading.Event)
-    fail_message: str = ""
-    lost: bool = False
-    lost_message: str = ""
-    closing: bool = False
-    lock: threading.Lock = field(default_factory=threading.Lock)
-    # telemetry (plant clock for host times)
-    samples: int = 0
-    pose: tuple[float, float, float, float] = (math.nan, math.nan, math.nan, math.nan)
-    vbat: float = math.nan
-    info: int = 0
-    rx_s: float = -math.inf
-    stamp_s: float = -math.inf
-    vehicle_s: float = 0.0
-    offset_s: float | None = None
-    raw_ms: int | None = None
-    wraps_ms: int = 0
-    rx_times: collections.deque = field(default_factory=lambda: collections.deque(maxlen=512))
-    rtt_s: float = 0.0
-    radio_quality: float = 1.0
-    log_config: LogConfig | None = None
-
-    def label(self) -> str:
-        return f"{self.name} ({self.uri})"
-
-
 class StateSource(Protocol):
     """Where the agents' poses come from: the on-board estimate here, motion capture later.
 
@@ -207,7 +139,7 @@ class OnboardEstimate:
     """Poses from each vehicle's own state estimate (``stateEstimate.*`` in the telemetry block)."""
 
     def __init__(self) -> None:
-        self._links: list[_Link] = []
+        self._links: list[Link] = []
 
     def start(self, plant: CrazyfliePlant) -> None:
         """Read from ``plant``'s links (their telemetry is already streaming)."""
@@ -252,7 +184,8 @@ class CrazyfliePlant(Plant):
         self.cfg = config
         self.dt_s = float(dt_s)
         self._clock = clock or MonotonicClock()
-        self.links = [_Link(i, names[i], uris[i]) for i in range(n_agents)]
+        self.fleet = Fleet(uris, names, config, self._clock)
+        self.links = self.fleet.links
         self.source: StateSource = state_source or OnboardEstimate()
         self._airborne = False
         self._may_spin = False  # armed (or arming): an emergency stop has something to stop
@@ -310,254 +243,20 @@ class CrazyfliePlant(Plant):
     def _now(self) -> float:
         return self._clock.now()
 
-    def _wait(self, done: Callable[[], bool], timeout_s: float, poll_s: float = 0.01) -> bool:
-        """Poll ``done`` until true or the timeout; True if done (interruptible by Ctrl-C)."""
-        deadline = self._now() + timeout_s
-        while True:
-            if done():
-                return True
-            if self._now() >= deadline:
-                return False
-            self._clock.sleep_until(min(self._now() + poll_s, deadline))
-
-    def _reachable(self) -> list[_Link]:
-        """Links that are up and recently heard from."""
-        now = self._now()
-        return [lk for lk in self.links if self._link_ok(lk, now)]
-
-    def _link_ok(self, link: _Link, now: float) -> bool:
-        with link.lock:
-            return not link.lost and now - link.rx_s <= self.cfg.link_timeout_s
-
-    def _telemetry(self, link: _Link) -> tuple[tuple[float, float, float, float], int]:
-        with link.lock:
-            return link.pose, link.info
-
     # -- connect ------------------------------------------------------------------------------
     def _do_connect(self) -> None:
-        _init_drivers()
-        cache = os.path.expanduser(self.cfg.cache_dir) if self.cfg.cache_dir else None
-        for link in self.links:
-            cf = Crazyflie(rw_cache=cache)
-            link.cf = cf
-            cf.link_established.add_callback(lambda _uri, lk=link: lk.established.set())
-            cf.connected.add_callback(lambda _uri, lk=link: lk.connected.set())
-            cf.fully_connected.add_callback(lambda _uri, lk=link: lk.full.set())
-            cf.connection_failed.add_callback(lambda _uri, msg, lk=link: self._on_failed(lk, msg))
-            cf.connection_lost.add_callback(lambda _uri, msg, lk=link: self._on_lost(lk, msg))
-            cf.disconnected.add_callback(lambda _uri, lk=link: self._on_lost(lk, "disconnected"))
-            cf.link_statistics.latency_updated.add_callback(
-                lambda ms, lk=link: setattr(lk, "rtt_s", float(ms) / 1000.0)
-            )
-            cf.link_statistics.link_quality_updated.add_callback(
-                lambda q, lk=link: setattr(lk, "radio_quality", float(q) / 100.0)
-            )
+        self.fleet.create()
         try:
-            for link in self.links:
-                link.cf.open_link(link.uri)  # asynchronous: the set-up runs in cflib's threads
-            timeout = self.cfg.connect_timeout_s
-            self._wait(
-                lambda: all(lk.full.is_set() or lk.failed.is_set() for lk in self.links), timeout
-            )
-            problems = [self._connect_problem(lk, timeout) for lk in self.links]
-            problems = [p for p in problems if p]
-            if problems:
-                raise PlantError("; ".join(problems))
-            self._set_params()
-            self._wait_for_estimators()
-            self._start_telemetry()
+            self.fleet.connect()
             self.source.start(self)
         except BaseException:
             self._close_links()
             raise
 
-    def _on_failed(self, link: _Link, message: str) -> None:
-        # cflib's message spans lines (a summary, maybe "Exception:...", a traceback): keep the
-        # summary and the exception, on one line.
-        lines = [ln.strip() for ln in str(message or "unknown").splitlines() if ln.strip()]
-        keep = lines[:1] + [ln for ln in lines[1:2] if ln.startswith("Exception")]
-        link.fail_message = " ".join(keep) or "unknown"
-        link.failed.set()
-
-    def _on_lost(self, link: _Link, message: str) -> None:
-        if link.closing:
-            return
-        with link.lock:
-            link.lost = True
-            first = str(message).strip().splitlines()
-            link.lost_message = first[0] if first else "link lost"
-
-    def _connect_problem(self, link: _Link, timeout: float) -> str:
-        if link.full.is_set() and not link.failed.is_set():
-            return ""
-        who = f"cannot connect to {link.label()}"
-        if link.failed.is_set():
-            msg = link.fail_message
-            if "refused" in msg.lower():
-                return (
-                    f"{who}: nothing listens there (connection refused); check the URI and "
-                    "that the vehicle (or 'flightlab vcf') runs"
-                )
-            return f"{who}: {msg}; check the URI, the radio dongle and that the vehicle is on"
-        if not link.established.is_set():
-            return (
-                f"{who}: no reply within {timeout:g} s; the peer is silent: check the URI "
-                "(channel, address), that the vehicle is on and in range"
-            )
-        if not link.connected.is_set():
-            return (
-                f"{who}: the link answered but the TOC download stalled for {timeout:g} s "
-                "(a lost reply is never resent on udp://); retry, or raise "
-                "crazyflie.connect_timeout_s"
-            )
-        return (
-            f"{who}: parameter values did not all arrive within {timeout:g} s; retry, or raise "
-            "crazyflie.connect_timeout_s"
-        )
-
-    def _set_params(self) -> None:
-        wanted: list[tuple[str, float]] = [
-            ("stabilizer.estimator", 2),
-            ("kalman.resetEstimation", 1),
-            ("kalman.resetEstimation", 0),
-            *self.cfg.params,
-        ]
-        optional = {"stabilizer.estimator", "kalman.resetEstimation"}
-        for name, value in wanted:
-            pending: list[tuple[_Link, threading.Event]] = []
-            for link in self.links:
-                cf = link.cf
-                if cf.param.toc.get_element_by_complete_name(name) is None:
-                    if name in optional:
-                        continue
-                    raise PlantError(
-                        f"{link.label()} has no parameter {name}; check crazyflie.params "
-                        "against the firmware's parameter list"
-                    )
-                done = threading.Event()
-                group, pname = name.split(".")
-
-                def cb(_name: str, _value: str, ev: threading.Event = done) -> None:
-                    ev.set()
-
-                cf.param.add_update_callback(group=group, name=pname, cb=cb)
-                try:
-                    cf.param.set_value(name, value)
-                except AttributeError:
-                    raise PlantError(
-                        f"{link.label()}: parameter {name} is read-only; drop it from "
-                        "crazyflie.params"
-                    ) from None
-                pending.append((link, done))
-            for link, done in pending:
-                if not self._wait(done.is_set, 2.0):
-                    raise PlantError(
-                        f"{link.label()} did not confirm parameter {name} = {value} within 2 s"
-                    )
-
-    def _wait_for_estimators(self) -> None:
-        """After the estimator reset, wait until the position variances stop moving.
-
-        As cflib's examples do: every ``kalman.varPX/Y/Z`` within ``ESTIMATE_SPREAD`` over the last
-        ``ESTIMATE_WINDOW`` samples. Vehicles whose firmware does not log them are not waited for.
-        """
-        names = ("kalman.varPX", "kalman.varPY", "kalman.varPZ")
-        links = [
-            lk
-            for lk in self.links
-            if all(lk.cf.log.toc.get_element_by_complete_name(n) is not None for n in names)
-        ]
-        history: dict[int, collections.deque] = {
-            lk.index: collections.deque(maxlen=ESTIMATE_WINDOW) for lk in links
-        }
-        configs = []
-        for lk in links:
-            conf = LogConfig(name="flightlab-estimate", period_in_ms=10)
-            for n in names:
-                conf.add_variable(n, "float")
-            conf.data_received_cb.add_callback(
-                lambda _ts, data, _conf, h=history[lk.index]: h.append([data[n] for n in names])
-            )
-            lk.cf.log.add_config(conf)
-            conf.start()
-            configs.append((lk, conf))
-
-        def settled(lk: _Link) -> bool:
-            h = np.array(history[lk.index])
-            return len(h) == ESTIMATE_WINDOW and bool(np.all(np.ptp(h, axis=0) < ESTIMATE_SPREAD))
-
-        try:
-            timeout = self.cfg.estimate_timeout_s
-            if not self._wait(lambda: all(settled(lk) for lk in links), timeout):
-                bad = [lk.label() for lk in links if not settled(lk)]
-                raise PlantError(
-                    f"the position estimate of {', '.join(bad)} did not settle within "
-                    f"{timeout:g} s of the estimator reset; check the positioning "
-                    "system (deck, base stations, motion capture) and that it stands still"
-                )
-        finally:
-            for _lk, conf in configs:
-                conf.delete()
-
-    def _start_telemetry(self) -> None:
-        period = self.cfg.log_period_ms
-        for link in self.links:
-            cf = link.cf
-            for var, _ in LOG_VARIABLES:
-                if cf.log.toc.get_element_by_complete_name(var) is None:
-                    raise PlantError(
-                        f"{link.label()} does not log {var}; update its firmware (flightlab "
-                        "needs the supervisor port and supervisor.info, firmware 2025.02 or later)"
-                    )
-            conf = LogConfig(name="flightlab", period_in_ms=period)
-            for var, fetch in LOG_VARIABLES:
-                conf.add_variable(var, fetch)
-            conf.data_received_cb.add_callback(
-                lambda ts, data, _conf, lk=link: self._on_telemetry(lk, ts, data)
-            )
-            cf.log.add_config(conf)
-            link.log_config = conf
-            conf.start()
-        ok = self._wait(lambda: all(lk.samples > 0 for lk in self.links), 2.0 + 0.01 * period)
-        if not ok:
-            silent = [lk.label() for lk in self.links if lk.samples == 0]
-            raise PlantError(
-                f"no telemetry from {', '.join(silent)} within 2 s of starting its log block"
-            )
-
-    def _on_telemetry(self, link: _Link, timestamp_ms: int, data: dict) -> None:
-        """A log packet (cflib's receive thread): pose, battery, supervisor, and the timing."""
-        rx = self._now()
-        with link.lock:
-            if link.raw_ms is not None and timestamp_ms < link.raw_ms - (1 << 23):
-                link.wraps_ms += 1 << 24  # the 24-bit ms counter wrapped (every 4.7 h)
-            link.raw_ms = timestamp_ms
-            t_vehicle = (timestamp_ms + link.wraps_ms) / 1000.0
-            sample = rx - t_vehicle
-            if link.offset_s is None:
-                link.offset_s = sample
-            else:
-                # the lowest delay seen, allowed to drift by 100 ppm between the two clocks
-                link.offset_s = min(link.offset_s + 1e-4 * (rx - link.rx_s), sample)
-            stamp = min(t_vehicle + link.offset_s - 0.5 * link.rtt_s, rx)
-            link.stamp_s = max(link.stamp_s, stamp)
-            yaw = float(dynamics.wrap_angle(math.radians(data["stateEstimate.yaw"])))
-            link.pose = (
-                float(data["stateEstimate.x"]),
-                float(data["stateEstimate.y"]),
-                float(data["stateEstimate.z"]),
-                yaw,
-            )
-            link.vbat = float(data["pm.vbat"])
-            link.info = int(data["supervisor.info"])
-            link.rx_s = rx
-            link.rx_times.append(rx)
-            link.samples += 1
-
     # -- arm, take off, fly, land -------------------------------------------------------------
     def _do_arm(self) -> None:
         for link in self.links:
-            _, info = self._telemetry(link)
+            _, info = self.fleet.telemetry(link)
             if info & (BIT_LOCKED | BIT_CRASHED | BIT_TUMBLED):
                 raise PlantError(
                     f"{link.label()} is locked or crashed (supervisor {describe_supervisor(info)}); "
@@ -577,7 +276,7 @@ class CrazyfliePlant(Plant):
             "arm",
             self.links,
             lambda lk: lk.cf.supervisor.send_arming_request(True),
-            lambda lk: bool(self._telemetry(lk)[1] & BIT_ARMED),
+            lambda lk: bool(self.fleet.telemetry(lk)[1] & BIT_ARMED),
             0.3,
             2.0,
             "refused to arm (supervisor {state}); check it stands level and is not locked",
@@ -598,9 +297,9 @@ class CrazyfliePlant(Plant):
     def _until(
         self,
         what: str,
-        links: Sequence[_Link],
-        send: Callable[[_Link], None],
-        done: Callable[[_Link], bool],
+        links: Sequence[Link],
+        send: Callable[[Link], None],
+        done: Callable[[Link], bool],
         resend_s: float,
         timeout_s: float,
         failure: str,
@@ -617,21 +316,23 @@ class CrazyfliePlant(Plant):
             if not waiting:
                 return
             now = self._now()
-            lost = [lk for lk in waiting if not self._link_ok(lk, now)]
+            lost = [lk for lk in waiting if not self.fleet.link_ok(lk, now)]
             if lost:
                 raise PlantError(
                     f"link to {lost[0].label()} lost during {what} ({lost[0].lost_message or 'no telemetry'})"
                 )
-            locked = [lk for lk in waiting if self._telemetry(lk)[1] & (BIT_LOCKED | BIT_CRASHED)]
+            locked = [
+                lk for lk in waiting if self.fleet.telemetry(lk)[1] & (BIT_LOCKED | BIT_CRASHED)
+            ]
             if locked and what != "landing":  # a locked vehicle is down: landing is done
-                info = self._telemetry(locked[0])[1]
+                info = self.fleet.telemetry(locked[0])[1]
                 raise PlantError(
                     f"{locked[0].label()} locked during {what} (supervisor "
                     f"{describe_supervisor(info)}); reboot it"
                 )
             if now - start >= timeout_s:
                 lk = waiting[0]
-                pose, info = self._telemetry(lk)
+                pose, info = self.fleet.telemetry(lk)
                 state = describe_supervisor(info)
                 raise PlantError(
                     f"{lk.label()} " + failure.format(state=state, z=pose[2], x=pose[0], y=pose[1])
@@ -651,7 +352,7 @@ class CrazyfliePlant(Plant):
             "take-off",
             self.links,
             lambda lk: lk.cf.high_level_commander.takeoff(h, duration, yaw=None),
-            lambda lk: self._telemetry(lk)[0][2] >= 0.9 * h,
+            lambda lk: self.fleet.telemetry(lk)[0][2] >= 0.9 * h,
             duration + 0.5,
             2.0 * duration + 2.0,
             "did not reach the flight height (z {z:.2f} m, supervisor {state})",
@@ -664,8 +365,8 @@ class CrazyfliePlant(Plant):
                 link.cf.commander.send_notify_setpoint_stop(NOTIFY_STOP_VALID_MS)
             self._streaming = False
 
-    def _at(self, link: _Link, target: np.ndarray) -> bool:
-        (x, y, _z, yaw), _ = self._telemetry(link)
+    def _at(self, link: Link, target: np.ndarray) -> bool:
+        (x, y, _z, yaw), _ = self.fleet.telemetry(link)
         dist = math.hypot(x - target[0], y - target[1])
         dyaw = abs(float(dynamics.wrap_angle(yaw - target[2])))
         return dist <= self.cfg.start_tolerance_m and dyaw <= self.cfg.start_tolerance_rad
@@ -676,7 +377,7 @@ class CrazyfliePlant(Plant):
             self._notify_stop()
             duration = 1.0
             for lk in self.links:
-                (x, y, _z, yaw), _ = self._telemetry(lk)
+                (x, y, _z, yaw), _ = self.fleet.telemetry(lk)
                 t = starts[lk.index]
                 dist = math.hypot(x - t[0], y - t[1])
                 dyaw = abs(float(dynamics.wrap_angle(yaw - t[2])))
@@ -685,7 +386,7 @@ class CrazyfliePlant(Plant):
                 )
             h = cfg.flight_height_m
 
-            def go(lk: _Link) -> None:
+            def go(lk: Link) -> None:
                 x, y, th = (float(v) for v in starts[lk.index])
                 lk.cf.high_level_commander.go_to(x, y, h, th, duration)
 
@@ -732,7 +433,7 @@ class CrazyfliePlant(Plant):
             yawrate_deg_s = math.degrees(w)
             if world:
                 vx, vy = velocity_world_setpoint(v, w, float(state[lk.index, 2]), self.dt_s)
-                z = self._telemetry(lk)[0][2]
+                z = self.fleet.telemetry(lk)[0][2]
                 vz = max(-0.2, min(0.2, h - z)) if math.isfinite(z) else 0.0  # back to height
                 lk.cf.commander.send_velocity_world_setpoint(vx, vy, vz, yawrate_deg_s)
             else:
@@ -745,7 +446,7 @@ class CrazyfliePlant(Plant):
         try:
             self._notify_stop()
             duration = self.cfg.land_duration_s
-            reachable = self._reachable()
+            reachable = self.fleet.reachable()
             for lk in self.links:
                 if lk not in reachable:  # may still hear us: tell it too, but do not wait for it
                     lk.cf.high_level_commander.land(0.0, duration, yaw=None)
@@ -763,23 +464,25 @@ class CrazyfliePlant(Plant):
             self._stop_motors()  # a second Ctrl-C while landing: stop now
             raise
 
-    def _landed(self, lk: _Link) -> bool:
-        (_, _, z, _), info = self._telemetry(lk)
+    def _landed(self, lk: Link) -> bool:
+        (_, _, z, _), info = self.fleet.telemetry(lk)
         return z <= LANDED_Z_M or bool(info & (BIT_LOCKED | BIT_CRASHED))
 
     def _do_disarm(self) -> None:
         if not self.cfg.arm:
             return
-        links = self._reachable()
+        links = self.fleet.reachable()
         # Disarming while the supervisor still counts the vehicle as flying (2 s after its motors
         # went to idle) locks it: wait for the supervisor's own verdict first.
-        self._wait(lambda: all(not self._telemetry(lk)[1] & BIT_FLYING for lk in links), 4.0)
-        links = [lk for lk in links if not self._telemetry(lk)[1] & BIT_FLYING]
+        self.fleet.wait(
+            lambda: all(not self.fleet.telemetry(lk)[1] & BIT_FLYING for lk in links), 4.0
+        )
+        links = [lk for lk in links if not self.fleet.telemetry(lk)[1] & BIT_FLYING]
         self._until(
             "disarm",
             links,
             lambda lk: lk.cf.supervisor.send_arming_request(False),
-            lambda lk: not self._telemetry(lk)[1] & BIT_ARMED,
+            lambda lk: not self.fleet.telemetry(lk)[1] & BIT_ARMED,
             0.3,
             2.0,
             "did not disarm (supervisor {state})",
@@ -807,29 +510,4 @@ class CrazyfliePlant(Plant):
     def _close_links(self) -> None:
         self._keepalive_stop.set()
         self.source.stop()
-        threads = []
-        for lk in self.links:
-            if lk.cf is None:
-                continue
-            lk.closing = True
-            t = threading.Thread(target=_close, args=(lk.cf,), name=f"cf-close-{lk.name}")
-            t.daemon = True
-            t.start()
-            threads.append(t)
-        for t in threads:
-            t.join(timeout=3.0)
-
-
-def _close(cf: Crazyflie) -> None:
-    """Close one link, quickly.
-
-    cflib 0.1.34's ``close_link`` stops the link driver first and then waits up to 1 s for its
-    packet thread, which wakes only when a packet arrives (or, after a link error, when its stop
-    event is set); stopping that thread first, while the telemetry still flows, lets it end
-    within one log period.
-    """
-    incoming = getattr(cf, "incoming", None)
-    if incoming is not None and incoming.is_alive():
-        incoming.stop()
-        incoming.join(timeout=0.2)
-    cf.close_link()
+        self.fleet.close()
