@@ -1,18 +1,23 @@
 """Fitting and refitting the learned CBF: from demonstrations P_dem, then with runtime data P_RL.
 
-This is what ``flightlab cbf fit`` and the training loop call; the mathematics lives in
-``safety/learned.py``.
+This is what ``flightlab cbf fit/refit/report`` and the training loop call: the fits, the
+runtime data of recorded flights, a fit's outputs (checkpoint, ``report.json``, ``h.png``) and the
+validity report in words. The mathematics lives in ``safety/learned.py``.
 
 Example::
 
     result = fit_from_demos(mission, load_demos("demos.npz"))
     save(result, "runs/cbf/cbf.pt")
+    states, actions = runtime_window(mission, ["runs/20261213-101500-connectivity"])
     result2 = refit(load_checkpoint("runs/cbf/cbf.pt"), mission, states, actions)
+    path, png = write_fit(result2, Path("runs/cbf2"), before=load_checkpoint("runs/cbf/cbf.pt"))
+    print(report_text(result2.report, result2.refits))
 """
 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -21,12 +26,15 @@ import numpy as np
 from flightlab.demos import Demos
 from flightlab.errors import ConfigError
 from flightlab.mission import CbfLayer, Mission
+from flightlab.plots import plot_barriers
+from flightlab.records import load_records, write_json_atomic
 from safety.cbf import class_k
 from safety.chain import check_compatible
 from safety.learned import (
     Checkpoint,
     Fit,
     PairData,
+    RuntimeWindow,
     expert_pairs,
     fit_barrier,
     save_checkpoint,
@@ -190,3 +198,100 @@ def save(result: CbfResult, path: str | Path) -> Path:
         train_states=result.train_states,
     )
     return Path(path)
+
+
+def runtime_window(mission: Mission, runs: Sequence[str | Path]) -> tuple[np.ndarray, np.ndarray]:
+    """X_RL of recorded flights: the most recent executed ``(states, actions)`` of the runs, in
+    order, as many as the mission's ``learned_cbf.window`` holds."""
+    records = [load_records(run) for run in runs]
+    window = RuntimeWindow(mission.learned_cbf.window)
+    for rec in records:
+        window.add(rec.state, rec.executed)
+    return window.states, window.actions
+
+
+def _pairs_title(n_rl: int) -> str:
+    return f"P_dem + {n_rl} P_RL pairs" if n_rl else "P_dem only"
+
+
+def _extent(circles: list[tuple[float, str]]) -> float:
+    """Half the side of the plotted square of z, m."""
+    return 1.2 * max(r for r, _ in circles) if circles else 2.0
+
+
+def write_fit(
+    result: CbfResult, out_dir: Path, before: Checkpoint | None = None
+) -> tuple[Path, Path]:
+    """Write a fit's checkpoint ``cbf.pt``, ``report.json`` and ``h.png`` (h over z, after the
+    panel of the checkpoint ``before`` it when given) into ``out_dir``; returns the checkpoint's
+    and the plot's paths."""
+    path = save(result, out_dir / "cbf.pt")
+    write_json_atomic(out_dir / "report.json", {"report": result.report, "refits": result.refits})
+    c = result.mission.constraints
+    circles = [(c.collision.min_separation_m, "d_min")] if c.collision else []
+    if c.connectivity:
+        circles.append((c.connectivity.max_separation_m, "d_max"))
+    panels = []
+    if before is not None:
+        panels.append(
+            (
+                "before: " + _pairs_title(len(before.rl.z)),
+                before.model_numpy(),
+                np.concatenate([before.dem.z, before.rl.z]),
+                before.z_layer,
+            )
+        )
+    z_exp = np.concatenate([result.dem.z, result.rl.z])
+    title = _pairs_title(len(result.rl.z))
+    panels.append((title, result.fit.model_numpy(), z_exp, result.fit.sets.z_layer))
+    png = plot_barriers(panels, out_dir / "h.png", _extent(circles), circles)
+    return path, png
+
+
+def plot_checkpoints(paths: Sequence[str], ckpts: Sequence[Checkpoint], png: str | Path) -> Path:
+    """h of each checkpoint, one panel each (titled by its directory), with the first one's
+    d_min and d_max; returns the plot's path."""
+    circles = []
+    if ckpts[0].min_separation_m:
+        circles.append((ckpts[0].min_separation_m, "d_min"))
+    if ckpts[0].max_separation_m:
+        circles.append((ckpts[0].max_separation_m, "d_max"))
+    panels = [
+        (
+            Path(p).parent.name or p,
+            ck.model_numpy(),
+            np.concatenate([ck.dem.z, ck.rl.z]),
+            ck.z_layer,
+        )
+        for p, ck in zip(paths, ckpts)
+    ]
+    return plot_barriers(panels, png, _extent(circles), circles)
+
+
+def report_text(report: dict, refits: list[dict]) -> str:
+    """The validity report of a fit in words, one indented line per condition."""
+
+    def f(key: str, fmt: str = "{:.3f}") -> str:
+        v = report.get(key)
+        return "n/a" if v is None else fmt.format(v)
+
+    lines = [
+        f"  data: {refits[-1]['pairs_dem']} P_dem pairs + {refits[-1]['pairs_rl']} P_RL pairs; "
+        f"layer samples {report['layer_samples']}; fit {f('fit_s', '{:.1f}')} s",
+        f"  held-out expert pairs with h >= gamma_safe: {f('heldout_safe_frac', '{:.1%}')} "
+        f"(h >= 0: {f('heldout_nonneg_frac', '{:.1%}')})",
+        f"  layer samples with h <= -gamma_unsafe: {f('layer_unsafe_frac', '{:.1%}')}",
+        f"  states in D where the derivative condition holds: "
+        f"{f('derivative_condition_frac', '{:.1%}')} of {report['d_states_checked']}",
+        f"  false-safe rate (h >= 0 outside Z): {f('false_safe_rate', '{:.2%}')} "
+        f"({report['false_safe_count']} of {report['dense_samples']} dense states); "
+        f"safe coverage {f('safe_coverage', '{:.1%}')}",
+        f"  L_h {f('L_h')} (prior {f('L_h_prior')}), L_q {f('L_q')}",
+        f"  eps_bar {f('eps_bar')} < gamma_unsafe/L_h = {f('eps_bar_bound')}: "
+        f"{'holds' if report['eps_bar_condition_holds'] else 'FAILS'} "
+        f"(locally at {f('eps_bar_condition_frac', '{:.0%}')} of layer samples)",
+        f"  eps {f('eps')} <= gamma_exp/L_q = {f('eps_bound', '{:.4f}')}: "
+        f"{'holds' if report['eps_condition_holds'] else 'FAILS'} "
+        f"(locally at {f('eps_condition_frac', '{:.0%}')} of expert pairs)",
+    ]
+    return "\n".join(lines)

@@ -14,6 +14,10 @@ motors), 141 stdout closed early (piped into ``head``).
 A command-line value that overrides a mission field (``--episodes``, ``--seed``, ``--chain``,
 ``--realtime``) is applied to the file's data before it is validated, so it passes the same rules
 as the field (see :class:`flightlab.mission.Override`).
+
+This module only parses, checks the input, dispatches to the domain modules and maps errors to
+exit codes; it is over 600 lines because every command's flags (:func:`build_parser`) and its
+handler (``cmd_*``) are kept in one place, the one reference of the command line.
 """
 
 from __future__ import annotations
@@ -27,8 +31,6 @@ import traceback
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
-
-import numpy as np
 
 from flightlab import errors
 from flightlab.config import parse, short_repr
@@ -362,125 +364,45 @@ def cmd_demos(args: argparse.Namespace) -> int:
     return errors.EXIT_SAFETY_VIOLATION if s["violation_ticks"] else errors.EXIT_OK
 
 
-def _print_cbf_report(report: dict, refits: list[dict]) -> None:
-    def f(key: str, fmt: str = "{:.3f}") -> str:
-        v = report.get(key)
-        return "n/a" if v is None else fmt.format(v)
-
-    lines = [
-        f"  data: {refits[-1]['pairs_dem']} P_dem pairs + {refits[-1]['pairs_rl']} P_RL pairs; "
-        f"layer samples {report['layer_samples']}; fit {f('fit_s', '{:.1f}')} s",
-        f"  held-out expert pairs with h >= gamma_safe: {f('heldout_safe_frac', '{:.1%}')} "
-        f"(h >= 0: {f('heldout_nonneg_frac', '{:.1%}')})",
-        f"  layer samples with h <= -gamma_unsafe: {f('layer_unsafe_frac', '{:.1%}')}",
-        f"  states in D where the derivative condition holds: "
-        f"{f('derivative_condition_frac', '{:.1%}')} of {report['d_states_checked']}",
-        f"  false-safe rate (h >= 0 outside Z): {f('false_safe_rate', '{:.2%}')} "
-        f"({report['false_safe_count']} of {report['dense_samples']} dense states); "
-        f"safe coverage {f('safe_coverage', '{:.1%}')}",
-        f"  L_h {f('L_h')} (prior {f('L_h_prior')}), L_q {f('L_q')}",
-        f"  eps_bar {f('eps_bar')} < gamma_unsafe/L_h = {f('eps_bar_bound')}: "
-        f"{'holds' if report['eps_bar_condition_holds'] else 'FAILS'} "
-        f"(locally at {f('eps_bar_condition_frac', '{:.0%}')} of layer samples)",
-        f"  eps {f('eps')} <= gamma_exp/L_q = {f('eps_bound', '{:.4f}')}: "
-        f"{'holds' if report['eps_condition_holds'] else 'FAILS'} "
-        f"(locally at {f('eps_condition_frac', '{:.0%}')} of expert pairs)",
-    ]
-    print("\n".join(lines))
-
-
 def cmd_cbf(args: argparse.Namespace) -> int:
     """Fit, refit or report the learned CBF."""
     from flightlab import cbf
     from flightlab.demos import load_demos
-    from flightlab.plots import plot_barriers
-    from flightlab.records import write_json_atomic
     from safety.learned import load_checkpoint
-
-    def finish(result: cbf.CbfResult, out_dir: Path, prev: object | None) -> int:
-        path = cbf.save(result, out_dir / "cbf.pt")
-        write_json_atomic(
-            out_dir / "report.json", {"report": result.report, "refits": result.refits}
-        )
-        c = result.mission.constraints
-        circles = [(c.collision.min_separation_m, "d_min")] if c.collision else []
-        if c.connectivity:
-            circles.append((c.connectivity.max_separation_m, "d_max"))
-        panels = []
-        if prev is not None:
-            panels.append(("before: " + prev.label, prev.model, prev.z, prev.layer))  # type: ignore[attr-defined]
-        z_exp = np.concatenate([result.dem.z, result.rl.z])
-        title = "P_dem only" if not len(result.rl.z) else f"P_dem + {len(result.rl.z)} P_RL pairs"
-        panels.append((title, result.fit.model_numpy(), z_exp, result.fit.sets.z_layer))
-        extent = 1.2 * max(r for r, _ in circles) if circles else 2.0
-        png = plot_barriers(panels, out_dir / "h.png", extent, circles)
-        print(f"CBF of {result.mission.name} -> {path} (report.json, {png.name})")
-        _print_cbf_report(result.report, result.refits)
-        return errors.EXIT_OK
 
     if args.cbf_command in ("fit", "refit") and args.out and Path(args.out).exists():
         if not Path(args.out).is_dir():  # checked before a fit that may take minutes
             raise ConfigError("--out", f"{args.out} is a file; give a directory")
+    if args.cbf_command == "report":
+        ckpts = [load_checkpoint(p) for p in args.checkpoints]
+        for path, ck in zip(args.checkpoints, ckpts):
+            print(f"CBF {path} (mission {ck.mission}, {len(ck.refits)} fit(s))")
+            print(cbf.report_text(ck.report, ck.refits))
+        if args.png:
+            print(f"plot -> {cbf.plot_checkpoints(args.checkpoints, ckpts, args.png)}")
+        return errors.EXIT_OK
+    before = None
     if args.cbf_command == "fit":
         mission = load_mission(args.mission)
         demos = load_demos(args.demos)
-        out_dir = (
-            Path(args.out) if args.out else make_run_dir(Path(args.runs_dir), f"{mission.name}-cbf")
-        )
+        out_dir = _cbf_out_dir(args, mission.name)
         result = cbf.fit_from_demos(mission, demos)
-        out_dir.mkdir(parents=True, exist_ok=True)
-        return finish(result, out_dir, None)
-    if args.cbf_command == "refit":
-        from flightlab.records import load_records
-
-        ckpt = load_checkpoint(args.checkpoint)
+    else:  # refit
+        before = load_checkpoint(args.checkpoint)
         mission = load_mission(args.mission)
-        states, actions = [], []
-        for run in args.runs:
-            rec = load_records(run)
-            states.append(rec.state)
-            actions.append(rec.executed)
-        from safety.learned import RuntimeWindow
-
-        window = RuntimeWindow(mission.learned_cbf.window)
-        for s_, a_ in zip(states, actions):
-            window.add(s_, a_)
-        out_dir = (
-            Path(args.out) if args.out else make_run_dir(Path(args.runs_dir), f"{mission.name}-cbf")
-        )
-        result = cbf.refit(ckpt, mission, window.states, window.actions)
-        out_dir.mkdir(parents=True, exist_ok=True)
-
-        class Prev:
-            label = f"P_dem + {len(ckpt.rl.z)} P_RL pairs" if len(ckpt.rl.z) else "P_dem only"
-            model = ckpt.model_numpy()
-            z = np.concatenate([ckpt.dem.z, ckpt.rl.z])
-            layer = ckpt.z_layer
-
-        return finish(result, out_dir, Prev)
-    # report
-    ckpts = [load_checkpoint(p) for p in args.checkpoints]
-    for path, ck in zip(args.checkpoints, ckpts):
-        print(f"CBF {path} (mission {ck.mission}, {len(ck.refits)} fit(s))")
-        _print_cbf_report(ck.report, ck.refits)
-    if args.png:
-        circles = []
-        if ckpts[0].min_separation_m:
-            circles.append((ckpts[0].min_separation_m, "d_min"))
-        if ckpts[0].max_separation_m:
-            circles.append((ckpts[0].max_separation_m, "d_max"))
-        panels = [
-            (
-                Path(p).parent.name or p,
-                ck.model_numpy(),
-                np.concatenate([ck.dem.z, ck.rl.z]),
-                ck.z_layer,
-            )
-            for p, ck in zip(args.checkpoints, ckpts)
-        ]
-        extent = 1.2 * max(r for r, _ in circles) if circles else 2.0
-        print(f"plot -> {plot_barriers(panels, args.png, extent, circles)}")
+        states, actions = cbf.runtime_window(mission, args.runs)
+        out_dir = _cbf_out_dir(args, mission.name)
+        result = cbf.refit(before, mission, states, actions)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path, png = cbf.write_fit(result, out_dir, before)
+    print(f"CBF of {result.mission.name} -> {path} (report.json, {png.name})")
+    print(cbf.report_text(result.report, result.refits))
     return errors.EXIT_OK
+
+
+def _cbf_out_dir(args: argparse.Namespace, mission_name: str) -> Path:
+    """``--out``, or a new run directory under ``--runs-dir``."""
+    return Path(args.out) if args.out else make_run_dir(Path(args.runs_dir), f"{mission_name}-cbf")
 
 
 def cmd_train(args: argparse.Namespace) -> int:
