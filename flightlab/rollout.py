@@ -84,7 +84,7 @@ class BatchRollout:
         self.task = task
         self.sim = sim
         self.chain = chain
-        self.zone = SafeZone(task.mission)
+        self.zone = SafeZone(task.mission.zone)
 
     def run(
         self,

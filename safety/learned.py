@@ -212,4 +212,3 @@ class LearnedBarriers:
         dh[:, r, self._pi] = -np.einsum("epk,epka->epa", g, dq[:, self._pi])
         ha, dha = self.analytic.evaluate_batch(states)
         return np.concatenate([h, ha], axis=1), np.concatenate([dh, dha], axis=1)
-

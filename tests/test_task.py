@@ -213,10 +213,11 @@ def test_the_batched_chain_gives_each_environment_the_single_chain(name):
 def learned_barrier(m, seed=0):
     import torch
 
-    from safety.learned import BarrierNet, LearnedBarriers, NumpyBarrier
+    from safety.learned import LearnedBarriers
+    from safety.learned_fit import BarrierNet
 
     torch.manual_seed(seed)
-    return LearnedBarriers(m, NumpyBarrier(BarrierNet(2, (8, 8), 2.0)), 0.05)
+    return LearnedBarriers(m.zone, BarrierNet(2, (8, 8), 2.0).to_numpy(), 0.05)
 
 
 @pytest.mark.parametrize("name", ["connectivity", "obstacles"])
