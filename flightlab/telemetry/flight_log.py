@@ -53,7 +53,13 @@ import numpy as np
 import rerun as rr
 
 from flightlab.mission import Mission
-from flightlab.records import TERMINAL_ABORTED, TERMINAL_DEADLOCK, TERMINAL_GOAL, TERMINAL_NONE
+from flightlab.records import (
+    TERMINAL_ABORTED,
+    TERMINAL_DEADLOCK,
+    TERMINAL_GOAL,
+    TERMINAL_NONE,
+    TERMINAL_OUTSIDE,
+)
 from flightlab.telemetry.protocol import Announce, EventFrame, RerunTarget, TickFrame
 from flightlab.telemetry.scene import flight_blueprint, link_colors, log_flight_scene
 from flightlab.telemetry.sinks import ClosingLog, finish, open_stream
@@ -73,7 +79,12 @@ NOTABLE_REASONS = {
     "non_finite": ("ERROR", "non-finite action: replaced by a stop"),
 }
 _LEVELS = {"none": "INFO", "warn": "WARN", "hold": "WARN", "land": "ERROR", "stop": "CRITICAL"}
-_OUTCOMES = {TERMINAL_GOAL: "goal", TERMINAL_ABORTED: "aborted", TERMINAL_DEADLOCK: "deadlock"}
+_OUTCOMES = {
+    TERMINAL_GOAL: "goal",
+    TERMINAL_OUTSIDE: "outside",
+    TERMINAL_ABORTED: "aborted",
+    TERMINAL_DEADLOCK: "deadlock",
+}
 
 
 class _Rows:
@@ -272,7 +283,11 @@ class RerunFlightLog(ClosingLog):
         self._reasons = list(reasons)
         if f.terminal != TERMINAL_NONE:
             outcome = _OUTCOMES.get(f.terminal, "truncated")
-            level = "WARN" if f.terminal in (TERMINAL_ABORTED, TERMINAL_DEADLOCK) else "INFO"
+            level = (
+                "WARN"
+                if f.terminal in (TERMINAL_ABORTED, TERMINAL_DEADLOCK, TERMINAL_OUTSIDE)
+                else "INFO"
+            )
             rows["text"].add(
                 k, ft, (f"episode {f.episode} ended: {outcome} after {f.step} steps", level)
             )
