@@ -33,10 +33,15 @@ from pathlib import Path
 
 import numpy as np
 
+from drivers import create_plant
+from flightlab.clock import ManualClock
 from flightlab.errors import DataError
 from flightlab.mission import Mission, mission_from_data
+from flightlab.policies import Expert
 from flightlab.records import load_records
+from flightlab.runner import run_flight
 from flightlab.starts import sample_start, start_barriers
+from safety.chain import select_chain
 from safety.constraints import SafeZone
 
 FORMAT_VERSION = 1
@@ -165,11 +170,6 @@ def record_demos(
 
     Returns the demonstrations (also left as ``run_dir/demos.npz``) and the flight result.
     """
-    from drivers import create_plant
-    from flightlab.clock import ManualClock
-    from flightlab.policies import Expert
-    from flightlab.runner import run_flight
-    from safety.chain import select_chain
 
     m = select_chain(mission, "cbf+shield")
     seed = m.seed if seed is None else seed

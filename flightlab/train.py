@@ -36,11 +36,12 @@ import numpy as np
 import torch
 
 from drivers import create_vec_sim
-from flightlab import signals
+from flightlab import cbf, signals
+from flightlab.demos import record_demos
 from flightlab.errors import ConfigError, DataError
 from flightlab.learned_policy import CHECKPOINT_VERSION, load_training_checkpoint, torch_save_atomic
-from flightlab.mission import Mission
-from flightlab.records import write_json_atomic
+from flightlab.mission import Episodes, Mission
+from flightlab.records import load_records, write_json_atomic
 from flightlab.rollout import BatchRollout, Step
 from flightlab.settings.learning import TD3Config
 from flightlab.settings.safety import CbfLayer, ShieldLayer
@@ -51,6 +52,8 @@ from flightlab.transitions import add_transitions
 from safety.chain import ARMS, build_chain, select_chain
 from safety.constraints import CONSTRAINT_TYPES
 from safety.layers import SafetyChain
+from safety.learned_aggregate import RuntimeWindow
+from safety.learned_checkpoint import load_checkpoint
 
 
 def arm_mission(mission: Mission, arm: str, cbf_checkpoint: Path | None) -> Mission:
@@ -124,10 +127,6 @@ class Trainer:
     def _demonstrations(self) -> None:
         """Record P_dem with the expert; seed the replay buffer with its transitions (every arm,
         if ``training.replay_demos``); fit the first learned CBF (learned arms)."""
-        from flightlab import cbf
-        from flightlab.demos import record_demos
-        from flightlab.mission import Episodes
-        from flightlab.records import load_records
 
         t = self.tcfg
         m = self.base.replace(episodes=Episodes(t.demo_episodes, self.base.episodes.max_steps))
@@ -371,7 +370,6 @@ class Trainer:
         self.telemetry.episodes(self.episodes)  # a resumed run's earlier episodes
         if self.arm != "rl":
             self.telemetry.barrier(self.refits, self.cbf_path)
-        from safety.learned_aggregate import RuntimeWindow
 
         self.window = RuntimeWindow(self.base.learned_cbf.window)
         if self.window_init is not None:
@@ -450,8 +448,6 @@ class Trainer:
         self.save()
 
     def _refit(self, dest: Path) -> None:
-        from flightlab import cbf
-        from safety.learned_checkpoint import load_checkpoint
 
         result = cbf.refit(
             load_checkpoint(str(self.cbf_path)), self.base, self.window.states, self.window.actions

@@ -1,25 +1,27 @@
 """The CBF-QP filter over a batch of environments: one block-structured OSQP problem per tick.
 
 Training steps E environments at once. :class:`BatchCbf` evaluates every environment's barrier
-rows together (``barrier.evaluate_batch``: states ``(E, N, 3)`` -> ``h (E, m)``, ``dh (E, m, N,
-3)``), passes the environments whose proposals keep every row, and solves the QPs of all the others
-as one problem: E blocks of the filter's QP side by side (the dense row pattern of the barrier,
-every pair a row), set up once for E and updated every tick. A block whose environment needs no
-solve has its rows switched off (``l = -inf``) and its reference at the proposal, so its solution
-is the proposal; the blocks do not couple, so the problem's solution is each environment's own.
+rows together (``barrier.evaluate_batch``: states ``(E, N, 3)`` -> ``h (E, m)``,
+``dh (E, m, N, 3)``), passes the environments whose proposals keep every row, and solves the QPs
+of the others as one problem: one block of the filter's QP (the barrier's dense row pattern) per
+environment that needs a solve, side by side. The problem has room for a power of two of blocks
+(set up once per size and updated every tick); spare blocks have their rows switched off
+(``l = -inf``). The blocks do not couple, so the problem's solution is each environment's own.
+Each environment's last primal and dual iterate warm-starts its block.
 
-An environment whose block does not solve cleanly (the problem is infeasible, or the block's
-solution breaks one of its rows) is handed to the layer's single-environment ``filter``, which
-solves its hard QP and its relaxed one, with their reasons (``infeasible_relaxed``,
-``solver_failed``); so do non-finite inputs. The result per environment is the single filter's
-to the solver's tolerance (tested against it).
+The solve stops after ``BLOCK_MAX_ITER`` iterations: a few environments' QPs need thousands where
+most need tens, and the iterations run until the slowest block settles. Blocks whose own
+residuals meet OSQP's tolerances are kept; an environment whose block has not settled, or breaks
+one of its rows, or whose problem fails as a whole, is handed to the layer's single-environment
+``filter``, which solves its hard QP and its relaxed one, with their reasons
+(``infeasible_relaxed``, ``solver_failed``); so do non-finite inputs. The result per environment
+is the single filter's to the solver's tolerance (tested against it).
 
-Why one block problem (measured on the collision mission, 64 environments, learned CBF, about a
-quarter of them needing a solve per tick; ``bench/bench_batch.py``): OSQP's cost per call is
+Why blocks (``docs/safety-chain.md``, "Batches", with the measurements): OSQP's cost per call is
 mostly fixed (the update and the Python around it, tens of microseconds), so one call for every
-environment costs about what one environment's call costs, while E separate calls cost E times
-that. A hand-written batched active-set solver in numpy would remove OSQP's iterations but add
-a second QP solver to test against the first; the block problem keeps the one solver and its
+environment that needs a solve costs about what one environment's call costs, where E separate
+calls cost E times that. A batched solver of our own would avoid OSQP's iterations but add a
+second QP solver to validate against the first; the block problem keeps the one solver and its
 settings.
 
 Example::

@@ -99,3 +99,18 @@ def test_the_cycle_finder_finds_a_cycle():
     graph = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}
     assert cycles(graph) == [{"a", "b", "c"}]
     assert cycles({"a": {"b"}, "b": set()}) == []
+
+
+#: A module longer than this says why at its top ("over 600 lines because ...").
+MAX_LINES = 600
+
+
+def test_long_modules_say_why_at_their_top():
+    long = []
+    for pkg in PACKAGES:
+        for path in (ROOT / pkg).rglob("*.py"):
+            text = path.read_text()
+            doc = ast.get_docstring(ast.parse(text)) or ""
+            if text.count("\n") > MAX_LINES and "over 600 lines because" not in doc:
+                long.append(f"{path.relative_to(ROOT)} ({text.count(chr(10))} lines)")
+    assert not long, f"split these or say why at their top: {long}"
