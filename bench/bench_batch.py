@@ -73,7 +73,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--envs", type=int, default=64)
     ap.add_argument("--episodes", type=int, default=64)
-    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--rounds", type=int, default=5)
     args = ap.parse_args()
     torch.set_num_threads(1)
     load0 = os.getloadavg()[0]
@@ -108,16 +108,20 @@ def main() -> None:
     rl_rate = med["rl"]
     print(
         f"collision, {args.envs} envs, {args.episodes} exploring episodes per measurement, "
-        f"medians of {args.rounds} alternated rounds (updates excluded):"
+        f"{args.rounds} alternated rounds (updates excluded); rates: medians over the rounds; "
+        "ratios: medians of each round's own ratio (the machine's speed drifts between rounds):"
     )
     print(f"  rl                              {rl_rate:9,.0f} env-steps/s")
     for barrier in ("analytic", "learned"):
-        b = med[f"cbf+shield {barrier}, batched"]
-        p = med[f"cbf+shield {barrier}, per env"]
+        b, p = rates[f"cbf+shield {barrier}, batched"], rates[f"cbf+shield {barrier}, per env"]
+        speedup = float(np.median(np.divide(b, p)))
+        of_rl = float(np.median(np.divide(b, rates["rl"])))
         print(
-            f"  cbf+shield {barrier:8s} per env    {p:9,.0f} env-steps/s\n"
-            f"  cbf+shield {barrier:8s} batched    {b:9,.0f} env-steps/s  "
-            f"({b / p:.1f}x per env, {b / rl_rate:.2f} of rl)"
+            f"  cbf+shield {barrier:8s} per env    {float(np.median(p)):9,.0f} env-steps/s\n"
+            f"  cbf+shield {barrier:8s} batched    {float(np.median(b)):9,.0f} env-steps/s  "
+            f"({speedup:.1f}x per env, {of_rl:.2f} of rl; rounds: "
+            + ", ".join(f"{x / y:.1f}x/{x / r:.2f}" for x, y, r in zip(b, p, rates["rl"]))
+            + ")"
         )
     print(f"load average {os.getloadavg()[0]:.2f} at end")
 

@@ -1,6 +1,6 @@
 """Benchmark: TD3 gradient updates per second, ours against stable-baselines3's TD3 at the same
-network sizes and batch size (measured in this run), and environment steps per second during
-training (flying a batch through each arm's chain, updates excluded).
+network sizes and batch size (measured in this run). Environment steps per second while
+training: ``bench/bench_batch.py``.
 
 Ours runs twice: eager (the default) and with ``td3.compile`` (torch.compile; its one-off compile
 is done before timing and reported apart).
@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import dataclasses
 import platform
-import tempfile
 import time
 from pathlib import Path
 
@@ -22,7 +21,6 @@ import torch
 from flightlab.mission import load_mission
 from flightlab.observation import obs_dim
 from flightlab.td3 import TD3, ReplayBuffer
-from flightlab.train import Trainer
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -105,21 +103,6 @@ def sb3(n_obs, n_act, cfg):
     return round_
 
 
-def env_steps_per_s(mission, arm):
-    with tempfile.TemporaryDirectory() as tmp:
-        t = Trainer(mission, arm, 0, Path(tmp))
-        t.out_dir.mkdir(parents=True, exist_ok=True)
-        t._demonstrations()
-        from safety.learned_aggregate import RuntimeWindow
-
-        t.window = RuntimeWindow(mission.learned_cbf.window)
-        chain = t._chain()
-        t0 = time.perf_counter()
-        steps0 = t.total_steps
-        t.fly_episodes(8, chain, explore=True)
-        return (t.total_steps - steps0) / (time.perf_counter() - t0)
-
-
 def main() -> None:
     torch.set_num_threads(1)
     print(
@@ -143,11 +126,6 @@ def main() -> None:
             f"({eager / base:.2f}x), flightlab td3.compile {comp:,.0f} updates/s "
             f"({comp / base:.2f}x; compile and warm-up {compile_s:.1f} s); "
             f"medians of {ROUNDS} alternated rounds of {ROUND_UPDATES} updates"
-        )
-    for arm in ("rl", "cbf+shield"):
-        print(
-            f"[env] collision, {m.training.n_envs} envs, arm {arm}: "
-            f"{env_steps_per_s(m, arm):,.0f} env-steps/s while training (updates excluded)"
         )
 
 

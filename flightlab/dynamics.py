@@ -47,6 +47,21 @@ def g(x: np.ndarray) -> np.ndarray:
     return out
 
 
+def lie_derivatives(dh: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(L_f h, L_g h)`` of rows whose state gradients ``dh`` are ``(..., m, N, 3)`` at joint
+    states ``x`` ``(..., N, 3)``: ``(..., m)`` and ``(..., m, N, 2)``.
+
+    ``dh f(x)`` and ``dh g(x)`` written out for the unicycle (``f = 0``; ``g``'s columns are
+    ``(cos th, sin th, 0)`` and ``(0, 0, 1)``): the batched CBF filter's fast path, tested against
+    the products with :func:`f` and :func:`g`.
+    """
+    th = np.asarray(x, dtype=float)[..., None, :, 2]  # (..., 1, N): broadcast over the rows
+    lg = np.empty(dh.shape[:-1] + (ACTION_DIM,))
+    lg[..., 0] = dh[..., 0] * np.cos(th) + dh[..., 1] * np.sin(th)
+    lg[..., 1] = dh[..., 2]
+    return np.zeros(dh.shape[:-2]), lg
+
+
 def xdot(x: np.ndarray, u: np.ndarray) -> np.ndarray:
     """``f(x) + g(x) u`` for states ``(..., N, 3)`` and actions ``(..., N, 2)``."""
     return f(x) + np.einsum("...ij,...j->...i", g(x), u)

@@ -210,47 +210,46 @@ class LookaheadBarriers:
         states = np.asarray(states, dtype=float)
         n_envs, n = states.shape[0], self.n_agents
         th = states[..., 2]
-        q = lookahead_points(states, self.l)  # (E, N, 2)
-        dq_dth = self.l * np.stack([-np.sin(th), np.cos(th)], axis=-1)
-        hs: list[np.ndarray] = []
-        jac: list[np.ndarray] = []
+        c, s = np.cos(th), np.sin(th)
+        q = states[..., :2] + self.l * np.stack([c, s], axis=-1)  # (E, N, 2)
+        dq_dth = self.l * np.stack([-s, c], axis=-1)
+        h = np.empty((n_envs, self.n_rows))
+        dh = np.zeros((n_envs, self.n_rows, n, 3))
 
-        def grad_rows(dh_dq: np.ndarray, agents: np.ndarray) -> np.ndarray:
-            """Jacobian rows ``(E, r, N, 3)`` from dh/dp~ ``(E, r, 2)`` of one agent per row."""
-            out = np.zeros((n_envs, len(agents), n, 3))
-            r = np.arange(len(agents))
-            out[:, r, agents, :2] = dh_dq
-            out[:, r, agents, 2] = np.einsum("erk,erk->er", dh_dq, dq_dth[:, agents])
-            return out
+        def put(start: int, dh_dq: np.ndarray, agents: np.ndarray, sign: float = 1.0) -> None:
+            """Jacobians of rows ``start, start + 1, ...`` (one agent each) from dh/dp~
+            ``(E, r, 2)``."""
+            r = start + np.arange(len(agents))
+            dh[:, r, agents, :2] = sign * dh_dq
+            dh[:, r, agents, 2] = sign * np.einsum("erk,erk->er", dh_dq, dq_dth[:, agents])
 
         if self._coll is not None or self._conn is not None:
             diff = q[:, self._pi] - q[:, self._pj]
             dist = np.linalg.norm(diff, axis=-1)
             unit = diff / np.maximum(dist, 1e-12)[..., None]
-            for bound, sign in ((self._coll, 1.0), (self._conn, -1.0)):
+            for bound, sign, start in ((self._coll, 1.0, 0), (self._conn, -1.0, self._start_conn)):
                 if bound is None:
                     continue
-                hs.append(sign * (dist - bound))
-                jac.append(grad_rows(sign * unit, self._pi) + grad_rows(-sign * unit, self._pj))
+                h[:, start : start + self.n_pairs] = sign * (dist - bound)
+                put(start, unit, self._pi, sign)
+                put(start, unit, self._pj, -sign)
         if len(self._keep):
             agents = np.repeat(np.arange(n), len(self._keep))
             obst = np.tile(np.arange(len(self._keep)), n)
             diff = q[:, agents] - self._centres[obst]
             dist = np.linalg.norm(diff, axis=-1)
-            hs.append(dist - self._keep[obst])
-            jac.append(grad_rows(diff / np.maximum(dist, 1e-12)[..., None], agents))
+            h[:, self._start_obst : self._start_wall] = dist - self._keep[obst]
+            put(self._start_obst, diff / np.maximum(dist, 1e-12)[..., None], agents)
         if self._walls is not None:
             agents = np.repeat(np.arange(n), 4)
             side = np.tile(np.arange(4), n)
             axis = side // 2
             sign = np.where(side % 2 == 0, 1.0, -1.0)
-            hs.append(sign * (q[:, agents, axis] - self._walls[side]))
+            h[:, self._start_wall :] = sign * (q[:, agents, axis] - self._walls[side])
             g = np.zeros((len(agents), 2))
             g[np.arange(len(agents)), axis] = sign
-            jac.append(grad_rows(np.broadcast_to(g, (n_envs,) + g.shape), agents))
-        if not hs:
-            return np.zeros((n_envs, 0)), np.zeros((n_envs, 0, n, 3))
-        return np.concatenate(hs, axis=1), np.concatenate(jac, axis=1)
+            put(self._start_wall, np.broadcast_to(g, (n_envs,) + g.shape), agents)
+        return h, dh
 
     # -- sparse rows -------------------------------------------------------------------------
 

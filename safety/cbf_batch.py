@@ -48,6 +48,8 @@ HOLD_TOL = 1e-3
 #: by one against OSQP's own tolerances) and hands the others to the single filter, whose
 #: problem is small enough for its thousands of iterations to be cheap.
 BLOCK_MAX_ITER = 200
+#: Environments per block problem.
+BLOCK_ENVS = 16
 #: OSQP's absolute and relative tolerance (``OSQP_SETTINGS``), for the per-block check.
 EPS = float(OSQP_SETTINGS["eps_abs"])
 
@@ -78,32 +80,67 @@ class BatchCbf:
         self.rows = np.array(rows, dtype=int)
         self.cols = np.array(cols, dtype=int)
         self.coupling = b.pattern.sum(axis=1) >= 2
-        self._qps: dict[int, Qp] = {}
+        self._qps: dict[tuple[int, int | None], Qp] = {}
         #: Environments solved in the block problem, and those handed to the single filter.
         self.solved = 0
         self.handed_over = 0
-        #: ADMM iterations of the block solves, summed.
+        #: Block problems solved, and their ADMM iterations, summed.
+        self.block_solves = 0
         self.iterations = 0
         # Each environment's last primal and dual iterate (scaled inputs; row and box duals):
         # the block an environment takes changes from tick to tick, so its warm start is
         # assembled from these before every solve.
         self._wx = self._wy_rows = self._wy_box = np.zeros((0, 0))
 
-    def _qp(self, k: int) -> tuple[Qp, int]:
+    def _solve_blocks(
+        self,
+        envs: np.ndarray,
+        n_envs: int,
+        values: np.ndarray,
+        z_ref: np.ndarray,
+        b: np.ndarray,
+        max_iter: int | None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Solve the QPs of ``envs`` as blocks of one problem: their actions ``(k, 2N)`` and
+        which blocks settled (``max_iter`` None: OSQP's cap)."""
+        lay = self.layer
+        k = len(envs)
+        qp, size = self._qp(k, max_iter)
+        vals = np.zeros((size, len(self.rows)))
+        vals[:k] = values
+        z_all = np.zeros((size, self.nu))
+        z_all[:k] = z_ref
+        b_all = np.full((size, self.m), -np.inf)
+        b_all[:k] = b
+        self._warm_start(qp, size, envs, n_envs, z_ref)
+        res = qp.solve(vals.reshape(-1), (-2.0 * z_all).reshape(-1), b_all.reshape(-1))
+        self.iterations += res.info.iter
+        self.block_solves += 1
+        status = res.info.status_val
+        if status not in (1, 2, -2):  # not solved, inaccurate or out of iterations: none kept
+            qp.reset_warm_start()
+            return np.zeros((k, self.nu)), np.zeros(k, bool)
+        self._keep_iterate(res, k, envs)
+        u = np.clip(res.x[: k * self.nu].reshape(k, self.nu) * lay.scale, lay.low, lay.high)
+        if status == 1:
+            return u, np.ones(k, bool)
+        return u, self._converged(res, k, values, z_ref)
+
+    def _qp(self, k: int, max_iter: int | None) -> tuple[Qp, int]:
         """A block problem with room for ``k`` environments (the next power of two, set up on
-        first use) and its number of blocks."""
+        first use; ``max_iter`` None: OSQP's cap) and its number of blocks."""
         size = 1 << max(k - 1, 0).bit_length()
-        if size not in self._qps:
+        if (size, max_iter) not in self._qps:
             lay = self.layer
             e = np.arange(size)[:, None]
             rows = (e * self.m + self.rows).reshape(-1)
             cols = (e * self.nu + self.cols).reshape(-1)
             zl = np.tile(lay.low / lay.scale, size)
             zh = np.tile(lay.high / lay.scale, size)
-            self._qps[size] = Qp(
-                rows, cols, size * self.m, np.ones(size * self.nu), zl, zh, None, BLOCK_MAX_ITER
+            self._qps[size, max_iter] = Qp(
+                rows, cols, size * self.m, np.ones(size * self.nu), zl, zh, None, max_iter
             )
-        return self._qps[size], size
+        return self._qps[size, max_iter], size
 
     def _warm_start(
         self, qp: Qp, size: int, envs: np.ndarray, n_envs: int, z_ref: np.ndarray
@@ -182,49 +219,48 @@ class BatchCbf:
         single = ~(np.isfinite(raw).all(axis=1) & np.isfinite(states).reshape(n_envs, -1).all(1))
         if self.m == 0:
             return self._finish(states, actions, out, reason, single)
-        h, dh = lay.barrier.evaluate_batch(np.where(single[:, None, None], 0.0, states))
-        # Lg = dh/dx g(x), Lf = dh/dx f(x), per row: products summed over the state axis
-        # (faster than einsum at these sizes).
-        lg = (dh[..., None] * dynamics.g(states)[:, None]).sum(axis=-2)
+        h, dh = lay.barrier.evaluate_batch(
+            np.where(single[:, None, None], 0.0, states) if single.any() else states
+        )
+        lf, lg = dynamics.lie_derivatives(dh, states)
         lg = lg.reshape(n_envs, self.m, self.nu)
-        lf = (dh * dynamics.f(states)[:, None]).sum(axis=(-2, -1))
         b = -lay.alpha(h) - lf + lay.margin
         single |= ~(np.isfinite(lg).all(axis=(1, 2)) & np.isfinite(b).all(axis=1))
         broken = _rows_times(lg, out) < b
         need = broken.any(axis=1) & ~single
         envs = np.flatnonzero(need)
         if len(envs):
-            k = len(envs)
             u_ref = np.clip(
                 out[envs] + self.circulation(states[envs], dh[envs], broken[envs], out[envs]),
                 lay.low,
                 lay.high,
             )
-            qp, size = self._qp(k)
-            values = np.zeros((size, len(self.rows)))
-            values[:k] = lg[envs[:, None], self.rows, self.cols] * lay.scale[self.cols]
-            z_ref = np.zeros((size, self.nu))
-            z_ref[:k] = u_ref / lay.scale
-            b_all = np.full((size, self.m), -np.inf)
-            b_all[:k] = b[envs]
-            self._warm_start(qp, size, envs, n_envs, z_ref[:k])
-            res = qp.solve(values.reshape(-1), (-2.0 * z_ref).reshape(-1), b_all.reshape(-1))
-            lay.solves += k
-            self.iterations += res.info.iter
-            if res.info.status_val in (1, 2, -2):  # solved, inaccurate, or out of iterations
-                self._keep_iterate(res, k, envs)
-                u = res.x[: k * self.nu].reshape(k, self.nu) * lay.scale
-                u = np.clip(u, lay.low, lay.high)
-                holds = (_rows_times(lg[envs], u) >= b[envs] - HOLD_TOL).all(axis=1)
-                if res.info.status_val != 1:
-                    holds &= self._converged(res, k, values[:k], z_ref[:k])
-                out[envs[holds]] = u[holds]
-                reason[envs[holds]] = "filtered"
-                single[envs[~holds]] = True
-                self.solved += int(holds.sum())
-            else:
-                qp.reset_warm_start()
-                single[envs] = True
+            z_ref = u_ref / lay.scale
+            values = lg[envs[:, None], self.rows, self.cols] * lay.scale[self.cols]
+            lay.solves += len(envs)
+            # Round 1 with the iteration cap, round 2 (OSQP's own cap) for the blocks that had
+            # not settled; what still has not goes to the single filter.
+            for rounds_max_iter in (BLOCK_MAX_ITER, None):
+                if not len(envs):
+                    break
+                u = np.zeros((len(envs), self.nu))
+                settled = np.zeros(len(envs), bool)
+                for c in range(0, len(envs), BLOCK_ENVS):
+                    part = slice(c, c + BLOCK_ENVS)
+                    u[part], settled[part] = self._solve_blocks(
+                        envs[part],
+                        n_envs,
+                        values[part],
+                        z_ref[part],
+                        b[envs[part]],
+                        rounds_max_iter,
+                    )
+                ok = settled & (_rows_times(lg[envs], u) >= b[envs] - HOLD_TOL).all(axis=1)
+                out[envs[ok]] = u[ok]
+                reason[envs[ok]] = "filtered"
+                self.solved += int(ok.sum())
+                envs, values, z_ref = envs[~ok], values[~ok], z_ref[~ok]
+            single[envs] = True
         return self._finish(states, actions, out, reason, single)
 
     def _finish(

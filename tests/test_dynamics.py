@@ -84,3 +84,15 @@ def test_rollout_equals_repeated_steps():
     for k in range(12):
         ref = dynamics.step(ref, u, 0.05)
         np.testing.assert_allclose(states[k], ref, atol=1e-12, rtol=0)
+
+
+def test_lie_derivatives_equal_the_products_with_f_and_g():
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(5, 4, 3))  # 5 environments of 4 agents
+    dh = rng.normal(size=(5, 7, 4, 3))  # 7 rows
+    lf, lg = dynamics.lie_derivatives(dh, x)
+    np.testing.assert_allclose(lg, np.einsum("emnk,enkj->emnj", dh, dynamics.g(x)), atol=1e-14)
+    np.testing.assert_allclose(lf, np.einsum("emnk,enk->em", dh, dynamics.f(x)), atol=1e-14)
+    lf1, lg1 = dynamics.lie_derivatives(dh[0], x[0])  # one environment
+    np.testing.assert_allclose(lg1, lg[0], atol=1e-14)
+    assert lf1.shape == (7,)
