@@ -54,6 +54,48 @@ BLOCK_ENVS = 16
 EPS = float(OSQP_SETTINGS["eps_abs"])
 
 
+#: Active-set iterations of :func:`project` before an environment is left to OSQP.
+PROJECTION_ITERS = 6
+
+
+def project(
+    g: np.ndarray, b: np.ndarray, z_ref: np.ndarray, iters: int = PROJECTION_ITERS
+) -> tuple[np.ndarray, np.ndarray]:
+    """The point of ``{z : g z >= b}`` nearest ``z_ref``, for k problems at once, by active sets.
+
+    ``g`` ``(k, c, n)``, ``b`` ``(k, c)``, ``z_ref`` ``(k, n)``. Starting from the rows
+    ``z_ref`` breaks, each iteration solves the projection onto the active rows as equalities
+    (``z = z_ref + g_A^T lam``, ``g_A g_A^T lam = b_A - g_A z_ref``), drops rows with
+    ``lam < 0`` and adds rows the new ``z`` breaks. Returns ``z`` ``(k, n)`` and ``ok`` ``(k,)``:
+    where ``ok``, ``z`` meets the KKT conditions of the QP (every row holds to 1e-9, every
+    multiplier is non-negative; stationarity and complementarity hold by construction), so it is
+    the QP's exact solution; elsewhere it is not to be used.
+    """
+    k, c, _ = g.shape
+    q = g @ g.transpose(0, 2, 1)  # (k, c, c)
+    rhs = b - np.einsum("kcn,kn->kc", g, z_ref)
+    active = rhs > 0.0
+    eye = np.eye(c)
+    z = z_ref.copy()
+    ok = np.zeros(k, bool)
+    lam = np.zeros((k, c))
+    for _ in range(iters):
+        both = active[:, :, None] & active[:, None, :]
+        m = np.where(both, q, eye) + 1e-12 * eye
+        lam = np.linalg.solve(m, np.where(active, rhs, 0.0)[..., None])[..., 0]
+        lam = np.where(active, lam, 0.0)
+        z = z_ref + np.einsum("kcn,kc->kn", g, lam)
+        slack = np.einsum("kcn,kn->kc", g, z) - b
+        broken = slack < -1e-9
+        negative = lam < -1e-12
+        ok = ~(broken.any(axis=1) | negative.any(axis=1))
+        if ok.all():
+            break
+        # Drop the rows that pull the wrong way, add the rows still broken.
+        active = (active & ~negative) | broken
+    return z, ok
+
+
 def _rows_times(lg: np.ndarray, u: np.ndarray) -> np.ndarray:
     """``Lg u`` per environment: ``(E, m, nu)`` times ``(E, nu)`` -> ``(E, m)``."""
     return (lg * u[:, None, :]).sum(axis=-1)
@@ -84,6 +126,8 @@ class BatchCbf:
         #: Environments solved in the block problem, and those handed to the single filter.
         self.solved = 0
         self.handed_over = 0
+        #: Environments solved exactly by the active-set projection.
+        self.projected = 0
         #: Block problems solved, and their ADMM iterations, summed.
         self.block_solves = 0
         self.iterations = 0
@@ -236,8 +280,34 @@ class BatchCbf:
                 lay.high,
             )
             z_ref = u_ref / lay.scale
-            values = lg[envs[:, None], self.rows, self.cols] * lay.scale[self.cols]
             lay.solves += len(envs)
+            # Most QPs are settled exactly by a few active-set steps (checked against the KKT
+            # conditions); OSQP's blocks take the rest.
+            g_rows = lg[envs] * lay.scale  # scaled inputs
+            eye = np.eye(self.nu)
+            g_all = np.concatenate(
+                [
+                    g_rows,
+                    np.broadcast_to(eye, (len(envs),) + eye.shape),
+                    np.broadcast_to(-eye, (len(envs),) + eye.shape),
+                ],
+                axis=1,
+            )
+            b_all = np.concatenate(
+                [
+                    b[envs],
+                    np.broadcast_to(lay.low / lay.scale, (len(envs), self.nu)),
+                    np.broadcast_to(-lay.high / lay.scale, (len(envs), self.nu)),
+                ],
+                axis=1,
+            )
+            z, exact = project(g_all, b_all, z_ref)
+            done = envs[exact]
+            out[done] = np.clip(z[exact] * lay.scale, lay.low, lay.high)
+            reason[done] = "filtered"
+            self.projected += len(done)
+            envs, z_ref = envs[~exact], z_ref[~exact]
+            values = lg[envs[:, None], self.rows, self.cols] * lay.scale[self.cols]
             # Round 1 with the iteration cap, round 2 (OSQP's own cap) for the blocks that had
             # not settled; what still has not goes to the single filter.
             for rounds_max_iter in (BLOCK_MAX_ITER, None):

@@ -149,11 +149,12 @@ class NumpyBarrier:
     def __call__(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``h`` ``(M,)`` and ``dh/dz`` ``(M, d)`` at ``z`` ``(M, d)``."""
         s = np.asarray(z, float) * self.scale
-        h, g = self._one(s)
-        if self.symmetric:
-            h2, g2 = self._one(-s)
-            h, g = 0.5 * (h + h2), 0.5 * (g - g2)
-        return h, g * self.scale
+        if not self.symmetric:
+            h, g = self._one(s)
+            return h, g * self.scale
+        # Both halves in one pass (twice the rows, half the calls).
+        h2, g2 = self._one(np.stack([s, -s]))
+        return 0.5 * (h2[0] + h2[1]), 0.5 * (g2[0] - g2[1]) * self.scale
 
 
 class LearnedBarriers:

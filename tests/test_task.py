@@ -191,7 +191,10 @@ def test_the_batched_chain_gives_each_environment_the_single_chain(name):
     assert list(batch.reason) == [s.reason for s in singles]
     assert {"filtered", "pass"} <= set(batch.reason)
     assert batch.reason[0] == "non_finite_input"
-    np.testing.assert_allclose(batch.action, [s.action for s in singles], atol=2e-3)
+    # The single filter's OSQP stops at residuals of 1e-4; the batch's active-set projection is
+    # exact where it settles (test_the_projection_is_the_exact_qp_solution), so they differ by
+    # the single filter's inaccuracy.
+    np.testing.assert_allclose(batch.action, [s.action for s in singles], atol=1e-2)
     # The shield: environment e resamples as a shield seeded [seed, e] alone would.
     out = shield.filter_batch(states, batch.action)
     for e, (s, a) in enumerate(zip(states, batch.action)):
@@ -246,4 +249,39 @@ def test_the_batched_filter_on_a_learned_barrier_gives_the_single_filter():
     singles = [single.filter(s, a) for s, a in zip(states, proposals)]
     assert list(out.reason) == [s.reason for s in singles]
     assert "filtered" in set(out.reason)
-    np.testing.assert_allclose(out.action, [s.action for s in singles], atol=2e-3)
+    np.testing.assert_allclose(out.action, [s.action for s in singles], atol=1e-2)
+
+
+def test_the_projection_is_the_exact_qp_solution(monkeypatch):
+    """safety.cbf_batch.project against OSQP run to 1e-9 on random projections onto polytopes
+    (rows and a box, as in the CBF-QP); an infeasible problem is never reported settled."""
+    import safety.qp as qp_module
+    from safety.cbf_batch import project
+    from safety.qp import Qp
+
+    monkeypatch.setitem(qp_module.OSQP_SETTINGS, "eps_abs", 1e-10)
+    monkeypatch.setitem(qp_module.OSQP_SETTINGS, "eps_rel", 1e-10)
+    monkeypatch.setitem(qp_module.OSQP_SETTINGS, "max_iter", 200_000)
+    rng = np.random.default_rng(7)
+    k, m, n = 200, 6, 4
+    g = rng.normal(size=(k, m, n))
+    z_ref = rng.uniform(-1.0, 1.0, (k, n))
+    # Rows through a feasible point inside the box, some of them broken by z_ref.
+    inside = rng.uniform(-0.5, 0.5, (k, n))
+    b = np.einsum("kmn,kn->km", g, inside) - rng.uniform(0.0, 0.3, (k, m))
+    eye = np.broadcast_to(np.eye(n), (k, n, n))
+    g_all = np.concatenate([g, eye, -eye], axis=1)
+    b_all = np.concatenate([b, -np.ones((k, n)), -np.ones((k, n))], axis=1)
+    z, ok = project(g_all, b_all, z_ref)
+    assert ok.mean() > 0.9
+    rows, cols = np.nonzero(np.ones((m, n), bool))
+    qp = Qp(rows, cols, m, np.ones(n), -np.ones(n), np.ones(n), None)
+    for e in np.flatnonzero(ok):
+        res = qp.solve(g[e][rows, cols], -2.0 * z_ref[e], b[e])
+        assert res.info.status_val == 1
+        np.testing.assert_allclose(z[e], res.x, atol=1e-6)
+    # Infeasible: two opposite rows that no point keeps.
+    g_bad = np.zeros((1, 2, 2))
+    g_bad[0, 0, 0], g_bad[0, 1, 0] = 1.0, -1.0
+    _, ok_bad = project(g_bad, np.array([[1.0, 0.0]]), np.zeros((1, 2)))
+    assert not ok_bad.any()
