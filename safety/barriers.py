@@ -153,6 +153,18 @@ class LookaheadBarriers:
         for r, agents in enumerate(rows):
             self.pattern[r, agents] = True
         self.kinds = tuple(label.split(":")[0] for label in labels)
+        # The agents, obstacles and walls of the one-agent rows, in row order (evaluate_batch).
+        self._obst_rows = (
+            np.repeat(np.arange(n), len(self._keep)),
+            np.tile(np.arange(len(self._keep)), n),
+        )
+        side = np.tile(np.arange(4), n)
+        self._wall_rows = (
+            np.repeat(np.arange(n), 4),
+            side,
+            side // 2,
+            np.where(side % 2 == 0, 1.0, -1.0),
+        )
 
     def evaluate(self, state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Values ``(m,)`` and Jacobians ``(m, N, 3)`` of every row at ``state`` ``(N, 3)``."""
@@ -234,21 +246,18 @@ class LookaheadBarriers:
                 put(start, unit, self._pi, sign)
                 put(start, unit, self._pj, -sign)
         if len(self._keep):
-            agents = np.repeat(np.arange(n), len(self._keep))
-            obst = np.tile(np.arange(len(self._keep)), n)
+            agents, obst = self._obst_rows
             diff = q[:, agents] - self._centres[obst]
             dist = np.linalg.norm(diff, axis=-1)
             h[:, self._start_obst : self._start_wall] = dist - self._keep[obst]
             put(self._start_obst, diff / np.maximum(dist, 1e-12)[..., None], agents)
         if self._walls is not None:
-            agents = np.repeat(np.arange(n), 4)
-            side = np.tile(np.arange(4), n)
-            axis = side // 2
-            sign = np.where(side % 2 == 0, 1.0, -1.0)
+            agents, side, axis, sign = self._wall_rows
             h[:, self._start_wall :] = sign * (q[:, agents, axis] - self._walls[side])
-            g = np.zeros((len(agents), 2))
-            g[np.arange(len(agents)), axis] = sign
-            put(self._start_wall, np.broadcast_to(g, (n_envs,) + g.shape), agents)
+            # A wall row's dh/dp~ is +-1 along its axis: its Jacobian entries directly.
+            r = self._start_wall + np.arange(len(agents))
+            dh[:, r, agents, axis] = sign
+            dh[:, r, agents, 2] = sign * dq_dth[:, agents, axis]
         return h, dh
 
     # -- sparse rows -------------------------------------------------------------------------

@@ -333,3 +333,11 @@ def test_a_flight_with_a_learned_cbf_runs_on_numpy_alone(tmp_path):
     argv = ["fly", str(path), "--policy", "random", "--run-dir", str(tmp_path / "run")]
     got = _probe(tmp_path, argv + ["--quiet", "--rerun", "off"])
     assert got["code"] in (0, 3) and "torch" not in got["heavy"], got
+
+
+def test_the_barrier_networks_tanh_is_numpys():
+    from safety.learned import _tanh
+
+    x = np.concatenate([np.linspace(-40.0, 40.0, 10001), [0.0, -0.0, 1e-300, -1e-12]])
+    np.testing.assert_allclose(_tanh(x), np.tanh(x), rtol=0, atol=4e-16)
+    assert np.signbit(_tanh(np.array([-0.0])))[0]
