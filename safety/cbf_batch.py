@@ -73,7 +73,7 @@ def project(
     """
     k, c, _ = g.shape
     q = g @ g.transpose(0, 2, 1)  # (k, c, c)
-    rhs = b - np.einsum("kcn,kn->kc", g, z_ref)
+    rhs = b - (g @ z_ref[..., None])[..., 0]
     active = rhs > 0.0
     eye = np.eye(c)
     z = z_ref.copy()
@@ -84,8 +84,8 @@ def project(
         m = np.where(both, q, eye) + 1e-12 * eye
         lam = np.linalg.solve(m, np.where(active, rhs, 0.0)[..., None])[..., 0]
         lam = np.where(active, lam, 0.0)
-        z = z_ref + np.einsum("kcn,kc->kn", g, lam)
-        slack = np.einsum("kcn,kn->kc", g, z) - b
+        z = z_ref + (lam[:, None, :] @ g)[:, 0]
+        slack = (g @ z[..., None])[..., 0] - b
         broken = slack < -1e-9
         negative = lam < -1e-12
         ok = ~(broken.any(axis=1) | negative.any(axis=1))
@@ -245,9 +245,9 @@ class BatchCbf:
         grad = dh[..., :2] * rows[..., None, None]  # (E, m, N, 2), zero for rows it skips
         norm = np.linalg.norm(grad, axis=-1, keepdims=True)
         unit = np.divide(grad, norm, out=np.zeros_like(grad), where=norm > 1e-12)
-        into = np.maximum(-np.einsum("emnk,enk->emn", unit, pdot), 0.0)
+        into = np.maximum(-(unit * pdot[:, None]).sum(axis=-1), 0.0)  # (E, m, N)
         tangent = np.stack([unit[..., 1], -unit[..., 0]], axis=-1)
-        bias = lay.circulation_gain * np.einsum("emn,emnk->enk", into, tangent)  # (E, N, 2)
+        bias = lay.circulation_gain * (into[..., None] * tangent).sum(axis=1)  # (E, N, 2)
         du = np.stack([np.sum(bias * head, -1), np.sum(bias * side, -1) / l_m], axis=-1)
         return du.reshape(len(u), -1)
 
