@@ -301,7 +301,7 @@ class BatchCbf:
                 ],
                 axis=1,
             )
-            z, exact = project(g_all, b_all, z_ref)
+            z, exact = project(g_all, b_all, z_ref, PROJECTION_ITERS)
             done = envs[exact]
             out[done] = np.clip(z[exact] * lay.scale, lay.low, lay.high)
             reason[done] = "filtered"
