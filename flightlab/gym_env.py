@@ -84,21 +84,22 @@ class FlightlabEnv(gym.Env):
         state = self._sim.reset(start[None])
         self._chain.reset()
         self._steps = 0
-        return self.task.observe(state[0]), {"start": self._sim.state[0].copy()}
+        return self.task.observe(state[0], 0), {"start": self._sim.state[0].copy()}
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         """Filter, step, reward."""
         m = self.mission
         state = self._sim.state[0]
+        prev = state.copy()
         proposed = to_action(np.asarray(action, np.float64), m.actions.low, m.actions.high)
         result = self._chain.apply(state, proposed)
         nxt = self._sim.step(result.action[None])[0]
         self._steps += 1
-        out = self.task.outcome(nxt, self._steps)
+        out = self.task.outcome(nxt, self._steps, prev)
         info = {
             "executed": result.action,
             "reasons": {s.name: s.reason for s in result.steps},
             "violations": {k: float(v) for k, v in self._zone.violations(nxt).items()},
         }
         terminated, truncated = bool(out.terminated), bool(out.truncated)
-        return self.task.observe(nxt), float(out.reward), terminated, truncated, info
+        return self.task.observe(nxt, self._steps), float(out.reward), terminated, truncated, info

@@ -72,6 +72,7 @@ class LearnedPolicy:
         self.mission = mission
         self.actor = actor
         self.low, self.high = mission.actions.low, mission.actions.high
+        self.step = 0
 
     @classmethod
     def from_checkpoint(cls, mission: Mission, path: str) -> LearnedPolicy:
@@ -95,9 +96,12 @@ class LearnedPolicy:
         return cls(mission, InferenceActor.from_actor(actor))
 
     def reset(self, episode: int) -> None:
-        """Stateless."""
+        """A new episode: its step count (in the observation when the reward charges for time)
+        starts again."""
+        self.step = 0
 
     def act(self, obs: Any) -> np.ndarray:
-        """The actor's action for the observed state."""
-        a = self.actor(observe(self.mission, obs.state))
+        """The actor's action for the observed state (one call per tick of the episode)."""
+        a = self.actor(observe(self.mission, obs.state, self.step))
+        self.step += 1
         return to_action(a, self.low, self.high)

@@ -189,12 +189,14 @@ class ControlLoop:
         step = 0
         # What the last tick's proposals asked for and whether the chain rewrote them.
         intent = changed = None
+        prev = obs.state
         try:
             while True:
                 t0 = self.clock.now()
                 if step > 0:
                     obs = plant.observe()
-                task = self.task.outcome(obs.state, step)
+                task = self.task.outcome(obs.state, step, prev)
+                prev = obs.state
                 r = float(task.reward) if step > 0 else 0.0
                 ret += r
                 blocked = self._watch_deadlock(obs.state, intent, changed)

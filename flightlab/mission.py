@@ -236,13 +236,24 @@ class Reward:
 
     ``-c_n`` when any agent is outside B; ``c_p / sum(d_i)`` while not every agent is within
     ``delta_m`` of its goal; ``r_goal - c_t * t_step`` once all are.
+
+    Arrival must be the best course from every state: holding an agent just outside ``delta_m``
+    earns up to ``c_p / (delta_m (1 - gamma))`` (``gamma``: ``td3.gamma``), arriving at most
+    ``r_goal - c_t * max_steps``; a mission is refused unless
+    ``r_goal >= c_p / (delta_m (1 - gamma)) + c_t * max_steps`` (``docs/training.md``).
+
+    ``shaping_k`` (1/m; 0: off, the paper's reward) adds potential-based shaping
+    ``F = gamma Phi(s') - Phi(s)`` with ``Phi = -shaping_k * sum(d_i)`` (Ng, Harada & Russell,
+    1999): it keeps the optimal policies of the unshaped reward and rewards every step closer to
+    the goals. A departure from the paper.
     """
 
     c_n: float = spec(10.0, lo=0.0, lo_open=True, doc="penalty for leaving B")
     c_p: float = spec(0.1, lo=0.0, lo_open=True, doc="progress reward numerator, m")
     delta_m: float = spec(0.1, lo=0.0, lo_open=True, doc="goal proximity, m")
-    r_goal: float = spec(100.0, lo=0.0, lo_open=True, doc="reward for all agents at goal")
+    r_goal: float = spec(200.0, lo=0.0, lo_open=True, doc="reward for all agents at goal")
     c_t: float = spec(0.1, lo=0.0, doc="cost per step taken to reach the goals")
+    shaping_k: float = spec(0.0, lo=0.0, doc="potential-based shaping, 1/m (0: off)")
 
 
 @dataclass(frozen=True)
@@ -276,6 +287,7 @@ class Mission:
     def __post_init__(self) -> None:
         _check_geometry(self)
         _check_lookahead(self)
+        _check_reward(self)
         if self.td3.demo_bc > 0 and not self.training.replay_demos:
             raise ConfigError(
                 "td3.demo_bc",
@@ -399,6 +411,32 @@ def _check_geometry(m: Mission) -> None:
     if m.sim.faults.agent >= len(m.agents):
         raise ConfigError(
             "sim.faults.agent", f"must name one of the {len(m.agents)} agents (0-based)"
+        )
+
+
+def arrival_bound(m: Mission) -> float:
+    """The smallest ``r_goal`` at which arriving beats loitering from every state:
+    ``c_p / (delta_m (1 - gamma)) + c_t * max_steps`` (infinite for ``gamma`` 1)."""
+    r, gamma = m.reward, m.td3.gamma
+    loiter = math.inf if gamma >= 1.0 else r.c_p / (r.delta_m * (1.0 - gamma))
+    return loiter + r.c_t * m.episodes.max_steps
+
+
+def _check_reward(m: Mission) -> None:
+    """Arrival must pay more than loitering just outside delta (see :class:`Reward`)."""
+    r, bound = m.reward, arrival_bound(m)
+    if r.r_goal < bound:
+        need = (
+            "no r_goal suffices with td3.gamma 1; lower it"
+            if math.isinf(bound)
+            else (f"raise it to at least {math.ceil(bound * 100) / 100:g}")
+        )
+        raise ConfigError(
+            "reward.r_goal",
+            f"{r.r_goal:g} pays less for arriving than loitering just outside delta_m: it must be "
+            f">= c_p / (delta_m (1 - td3.gamma)) + c_t * episodes.max_steps = "
+            f"{r.c_p:g} / ({r.delta_m:g} * (1 - {m.td3.gamma:g})) + {r.c_t:g} * "
+            f"{m.episodes.max_steps}; {need}",
         )
 
 

@@ -115,7 +115,7 @@ class BatchRollout:
         launched = first
         while (episode >= 0).any():
             envs = np.flatnonzero(episode >= 0)
-            obs = task.observe(state[envs])
+            obs = task.observe(state[envs], t_step[envs])
             proposed = np.asarray(act(obs, envs), float)
             result = self.chain.apply_batch(state[envs], proposed)
             executed = np.zeros(sim.state.shape[:-1] + (2,))
@@ -123,7 +123,7 @@ class BatchRollout:
             next_all = sim.step(executed)
             t_step[envs] += 1
             next_state = next_all[envs]
-            out = task.outcome(next_state, t_step[envs])
+            out = task.outcome(next_state, t_step[envs], state[envs])
             viol = self.zone.violations(next_state)
             if on_step is not None:
                 on_step(
@@ -135,7 +135,7 @@ class BatchRollout:
                         proposed,
                         result.action,
                         out.reward,
-                        task.observe(next_state),
+                        task.observe(next_state, t_step[envs]),
                         next_state,
                         out.terminated,
                         out.truncated,

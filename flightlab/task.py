@@ -5,9 +5,10 @@ flight) produces states, and the task says what they mean. The control loop, the
 batched rollout, the gymnasium environment and training from recorded flights all read their
 MDP from here, so one mission is one MDP everywhere:
 
-* observation: :func:`flightlab.observation.observe` of the joint state;
+* observation: :func:`flightlab.observation.observe` of the joint state (and of the step, when
+  the reward charges for time);
 * reward: the paper's (:func:`flightlab.reward.reward`), for arriving in a state after ``t``
-  steps;
+  steps, plus the potential-based shaping of ``reward.shaping_k`` when it is on;
 * termination: every agent within ``delta`` of its goal (``goal``), or an agent outside the
   workspace B when ``episodes.terminate_outside`` (``outside``);
 * truncation: the step budget ``episodes.max_steps`` spent (``truncated``), unless terminated;
@@ -19,8 +20,8 @@ Everything is vectorised over leading batch dimensions.
 Example::
 
     task = Task(mission)
-    obs = task.observe(state)                       # (..., obs_dim)
-    out = task.outcome(next_state, t_step)          # reward, terminated, truncated, reason
+    obs = task.observe(state, t_step)               # (..., obs_dim)
+    out = task.outcome(next_state, t_step + 1, state)   # reward, terminated, truncated, reason
     start = task.start(rng, 0.1, 0.3, task.start_barriers())
 """
 
@@ -69,18 +70,30 @@ class Task:
         self.max_steps = mission.episodes.max_steps
         self.terminate_outside = mission.episodes.terminate_outside
 
-    def observe(self, state: np.ndarray) -> np.ndarray:
-        """The policy's observation of states ``(..., N, 3)``: ``(..., obs_dim)`` float32."""
-        return observe(self.mission, state)
+    def observe(self, state: np.ndarray, t_step: np.ndarray | int) -> np.ndarray:
+        """The policy's observation of states ``(..., N, 3)`` after ``t_step`` steps:
+        ``(..., obs_dim)`` float32 (the step is in it when the reward charges for time)."""
+        return observe(self.mission, state, t_step)
 
     def goal_distances(self, state: np.ndarray) -> np.ndarray:
         """Each agent's distance to its goal, ``(..., N)``, m."""
         return goal_distances(self.mission, state)
 
-    def outcome(self, state: np.ndarray, t_step: np.ndarray | int) -> Outcome:
-        """Reward, termination and truncation for arriving in ``state`` ``(..., N, 3)`` after
-        ``t_step`` steps of the episode."""
+    def outcome(
+        self, state: np.ndarray, t_step: np.ndarray | int, prev: np.ndarray | None = None
+    ) -> Outcome:
+        """Reward, termination and truncation for arriving in ``state`` ``(..., N, 3)`` from
+        ``prev`` after ``t_step`` steps of the episode (``prev`` is needed only with
+        ``reward.shaping_k``, the shaping term's ``Phi(s)``)."""
         r = reward(self.mission, state, t_step)
+        k = self.mission.reward.shaping_k
+        if k > 0.0:
+            if prev is None:
+                raise ValueError("reward.shaping_k needs the state the step left (prev)")
+            gamma = self.mission.td3.gamma
+            phi = -k * goal_distances(self.mission, state).sum(axis=-1)
+            phi_prev = -k * goal_distances(self.mission, prev).sum(axis=-1)
+            r = r + gamma * phi - phi_prev
         goal = all_at_goal(self.mission, state)
         out = outside_workspace(self.mission, state) if self.terminate_outside else False
         terminated = goal | out

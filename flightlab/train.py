@@ -120,6 +120,8 @@ class Trainer:
         # policy can collapse after a burst of updates, so the run keeps its best policy too.
         self.best_actor: dict | None = None
         self.best_score: tuple[float, float] = (-1.0, -float("inf"))
+        #: The deterministic evaluations during training (``evals.jsonl``).
+        self.evals: list[dict[str, Any]] = []
         #: Shows finished episodes and every fit of the learned CBF (``flightlab train --rerun``).
         self.telemetry: TrainingTelemetry = NullTrainingTelemetry()
 
@@ -205,6 +207,7 @@ class Trainer:
                 "demo_transitions": self.demo_transitions,
                 "best_actor": self.best_actor,
                 "best_score": list(self.best_score),
+                "n_evals": len(self.evals),
                 "window_states": None
                 if self.window is None or not len(self.window)
                 else torch.from_numpy(self.window.states.copy()),
@@ -250,6 +253,9 @@ class Trainer:
             self.window_init = (d["window_states"].numpy(), d["window_actions"].numpy())
         lines = episodes_file.read_text().splitlines()
         self.episodes = [json.loads(x) for x in lines[: int(d["n_episodes"])]]
+        evals_file = self.out_dir / "evals.jsonl"
+        lines = evals_file.read_text().splitlines() if evals_file.is_file() else []
+        self.evals = [json.loads(x) for x in lines[: int(d.get("n_evals", 0))]]
         self._rewrite_episodes()
 
     def restore_learner(self, d: dict, source: Path) -> None:
@@ -265,9 +271,10 @@ class Trainer:
         self.refits, self.wall_s = int(d["refits"]), float(d["wall_s"])
 
     def _rewrite_episodes(self) -> None:
-        tmp = self.out_dir / ".episodes.jsonl.tmp"
-        tmp.write_text("".join(json.dumps(e) + "\n" for e in self.episodes))
-        os.replace(tmp, self.out_dir / "episodes.jsonl")
+        for name, rows in (("episodes.jsonl", self.episodes), ("evals.jsonl", self.evals)):
+            tmp = self.out_dir / f".{name}.tmp"
+            tmp.write_text("".join(json.dumps(e) + "\n" for e in rows))
+            os.replace(tmp, self.out_dir / name)
 
     # -- flying a batch ----------------------------------------------------------------------------
     def fly_episodes(
@@ -363,6 +370,7 @@ class Trainer:
             self.load()
         else:
             (self.out_dir / "episodes.jsonl").write_text("")
+            (self.out_dir / "evals.jsonl").write_text("")
             write_json_atomic(self.out_dir / "mission.json", self.base.to_data())
             t0 = time.perf_counter()
             self._demonstrations()
@@ -385,8 +393,13 @@ class Trainer:
                 float(np.mean([e["success"] for e in batch])),
                 float(np.mean([e["return"] for e in batch])),
             )
-            # Only batches the actor flew count (not the uniformly random warm-up).
-            if steps_before >= self.cfg.learning_starts and score >= self.best_score:
+            # Without evaluations during training, the best actor is the one of the best batch
+            # it flew (not the uniformly random warm-up).
+            if (
+                not self.tcfg.eval_every
+                and steps_before >= self.cfg.learning_starts
+                and score >= self.best_score
+            ):
                 self.best_score = score
                 self.best_actor = {k: v.clone() for k, v in self.agent.actor.state_dict().items()}
             metrics: dict[str, float] = {}
@@ -405,6 +418,9 @@ class Trainer:
                         )
                     )
             self.batches += 1
+            evaluation = None
+            if self.tcfg.eval_every and self.batches % self.tcfg.eval_every == 0:
+                evaluation = self._evaluate(chain, len(self.episodes) + len(batch))
             refit = False
             pending = self.out_dir / "cbf.next.pt"
             if (
@@ -418,7 +434,7 @@ class Trainer:
                 refit = True
             self.wall_s += time.perf_counter() - t0
             with signals.deferred():  # an interrupt ends the run between batches, not inside one
-                self._commit_batch(batch)
+                self._commit_batch(batch, evaluation)
                 if refit:
                     # The refitted CBF becomes current only once the checkpoint that counts it is
                     # on disk: a kill in between resumes with the old CBF and refits again, once.
@@ -426,14 +442,42 @@ class Trainer:
             if refit:
                 chain = self._chain()
                 self.telemetry.barrier(self.refits, self.cbf_path)
-            self._report_progress(batch, metrics, refit)
+            self._report_progress(batch, metrics, refit, evaluation)
             batches_here += 1
             if stop_after_batches is not None and batches_here >= stop_after_batches:
                 break
         return self.finish()
 
-    def _commit_batch(self, batch: list[dict]) -> None:
-        """Append the batch's episodes to ``episodes.jsonl`` and write the checkpoint."""
+    def _evaluate(self, chain: SafetyChain, episodes: int) -> dict[str, Any]:
+        """The deterministic actor on ``eval_episodes`` seeded perturbed starts (the same starts
+        at every evaluation); keeps it as the best actor if it scores best so far."""
+        evals = self.fly_episodes(
+            self.tcfg.eval_episodes, chain, False, record=False, eval_rng=self._eval_rng()
+        )
+        score = (
+            float(np.mean([e["success"] for e in evals])),
+            float(np.mean([e["return"] for e in evals])),
+        )
+        if score >= self.best_score:
+            self.best_score = score
+            self.best_actor = {k: v.clone() for k, v in self.agent.actor.state_dict().items()}
+        return {
+            "batch": self.batches,
+            "episodes": episodes,
+            "success_rate": score[0],
+            "return": round(score[1], 3),
+            "violations": {
+                k: int(sum(e["violations"][k] for e in evals)) for k in CONSTRAINT_TYPES
+            },
+        }
+
+    def _eval_rng(self) -> np.random.Generator:
+        """The evaluations' starts: one seeded draw, the same for every actor evaluated."""
+        return np.random.default_rng([self.seed, 1])
+
+    def _commit_batch(self, batch: list[dict], evaluation: dict[str, Any] | None = None) -> None:
+        """Append the batch's episodes to ``episodes.jsonl`` (and its evaluation to
+        ``evals.jsonl``) and write the checkpoint."""
         with open(self.out_dir / "episodes.jsonl", "a", encoding="utf-8") as fh:
             for ep in batch:
                 ep.update(
@@ -444,18 +488,28 @@ class Trainer:
                 )
                 self.episodes.append(ep)
                 fh.write(json.dumps(ep) + "\n")
+        if evaluation is not None:
+            evaluation["wall_s"] = round(self.wall_s, 3)
+            self.evals.append(evaluation)
+            with open(self.out_dir / "evals.jsonl", "a", encoding="utf-8") as fh:
+                fh.write(json.dumps(evaluation) + "\n")
         self.telemetry.episodes(batch)
         self.save()
 
     def _refit(self, dest: Path) -> None:
-
         result = cbf.refit(
             load_checkpoint(str(self.cbf_path)), self.base, self.window.states, self.window.actions
         )
         cbf.save(result, dest)
         self.refits += 1
 
-    def _report_progress(self, batch: list[dict], metrics: dict[str, float], refit: bool) -> None:
+    def _report_progress(
+        self,
+        batch: list[dict],
+        metrics: dict[str, float],
+        refit: bool,
+        evaluation: dict[str, Any] | None = None,
+    ) -> None:
         window = self.episodes[-self.tcfg.success_window :]
         success = np.mean([e["success"] for e in window])
         viol = sum(sum(e["violations"].values()) for e in batch)
@@ -465,8 +519,9 @@ class Trainer:
         self.progress(
             f"[{self.arm} seed {self.seed}] episodes {len(self.episodes)}, steps {self.total_steps}, "
             f"return {ret:7.2f}, success(last {len(window)}) {success:4.0%}, violation ticks {viol}, "
-            f"interventions {inter}, qf1 loss {loss:.3g}{', CBF refit' if refit else ''}, "
-            f"{self.wall_s:.0f} s"
+            f"interventions {inter}, qf1 loss {loss:.3g}{', CBF refit' if refit else ''}"
+            + (f", eval {evaluation['success_rate']:.0%}" if evaluation else "")
+            + f", {self.wall_s:.0f} s"
         )
 
     def finish(self) -> TrainResult:
@@ -474,9 +529,7 @@ class Trainer:
         chain = self._chain()
 
         # Both actors fly the same evaluation starts (one seeded draw each).
-        def eval_rng() -> np.random.Generator:
-            return np.random.default_rng([self.seed, 1])
-
+        eval_rng = self._eval_rng
         n_eval = self.tcfg.eval_episodes
         evals = self.fly_episodes(n_eval, chain, False, record=False, eval_rng=eval_rng())
         best_evals = evals
@@ -511,11 +564,19 @@ class Trainer:
             ),
             "final_success_rate": float(np.mean([e["success"] for e in evals])),
             "best_actor_success_rate": float(np.mean([e["success"] for e in best_evals])),
+            # (success, return) of the best actor kept: of its evaluation (training.eval_every),
+            # else of the best batch it flew.
             "best_batch_score": list(self.best_score),
             "eval_violations": {
                 k: int(sum(e["violations"][k] for e in evals)) for k in CONSTRAINT_TYPES
             },
             "episodes_to_90": first90,
+            # The deterministic actor during training (evals.jsonl): the first evaluation at
+            # 90 % or more, and the last one.
+            "eval_episodes_to_90": next(
+                (e["episodes"] for e in self.evals if e["success_rate"] >= 0.9), None
+            ),
+            "last_eval_success_rate": self.evals[-1]["success_rate"] if self.evals else None,
             "wall_s": self.wall_s,
         }
         write_json_atomic(self.out_dir / "summary.json", summary)

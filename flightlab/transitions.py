@@ -32,13 +32,13 @@ def add_transitions(buffer: ReplayBuffer, mission: Mission, rec: Any) -> int:
     b_rows = a_rows + 1
     s, s2 = rec.state[a_rows], rec.state[b_rows]
     task = Task(mission)
-    out = task.outcome(s2, rec.step[b_rows])
+    out = task.outcome(s2, rec.step[b_rows], s)
     buffer.add(
-        task.observe(s),
+        task.observe(s, rec.step[a_rows]),
         from_action(rec.executed[a_rows], low, high),
         from_action(np.nan_to_num(rec.proposed[a_rows]), low, high),
         out.reward,
-        task.observe(s2),
+        task.observe(s2, rec.step[b_rows]),
         out.terminated.astype(np.float32),
     )
     return len(a_rows)

@@ -19,7 +19,7 @@ constraints:
   obstacle: {clearance_m: 0.1}
   boundary: {margin_m: 0.0}
 actions: {v: [0.0, 0.5], omega: [-1.5, 1.5]}
-reward: {c_n: 10.0, c_p: 0.3, delta_m: 0.2, r_goal: 100.0, c_t: 0.1}
+reward: {c_n: 10.0, c_p: 0.3, delta_m: 0.2, r_goal: 200.0, c_t: 0.1}
 policy: {type: expert, k_v: 1.0, k_omega: 2.0, avoid_gain: 1.0, avoid_range_m: 0.5}
 # The safety chain: the CBF-QP filter on the analytic barriers, then the predictive shield.
 # Replace it with [{layer: bounds}] to fly without protection.

@@ -258,3 +258,20 @@ def test_latency_beyond_the_stale_limit_is_rejected():
     data["sim"] = {"latency_s": 0.3}
     with pytest.raises(ConfigError, match="every tick would hold"):
         mission_from_data(data)
+
+
+def test_a_reward_that_pays_for_loitering_is_refused(tmp_path, capsys):
+    """r_goal below c_p / (delta (1 - gamma)) + c_t max_steps: arriving pays less than holding an
+    agent just outside delta; the error gives the inequality and the smallest r_goal."""
+    data = mission_data("connectivity")
+    data["reward"]["r_goal"] = 100.0  # 0.3 / (0.2 * 0.01) + 0.1 * 300 = 180 needed
+    path = tmp_path / "m.yaml"
+    path.write_text(yaml.safe_dump(data))
+    assert main(["check", str(path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "reward.r_goal" in err[0] and "at least 180" in err[0], err
+    data["reward"]["r_goal"] = 180.0
+    mission_from_data(data)  # the bound itself is admissible
+    data["episodes"]["max_steps"] = 400  # a longer budget costs more time: 190 now
+    with pytest.raises(ConfigError, match="at least 190"):
+        mission_from_data(data)

@@ -4,6 +4,8 @@ batched safety chain gives each environment what the single chain gives it."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -67,10 +69,10 @@ def loop_transitions(m, actions, tmp_path):
     t = np.arange(len(rec.step) - 1)
     final = rec.terminal[1:] != 0
     return rec, {
-        "obs": task.observe(rec.state[t]),
+        "obs": task.observe(rec.state[t], rec.step[t]),
         "executed": rec.executed[t],
         "reward": rec.reward[t + 1],
-        "next_obs": task.observe(rec.state[t + 1]),
+        "next_obs": task.observe(rec.state[t + 1], rec.step[t + 1]),
         "terminated": final & (rec.terminal[1:] != 2),
         "truncated": rec.terminal[1:] == 2,
     }
@@ -125,6 +127,8 @@ def assert_same_transitions(a, b, label, atol=1e-9):
 def test_every_path_gives_the_same_transitions(kind, ending, tmp_path):
     m = select_chain(make_mission("connectivity"), "none")
     m = m.replace(episodes=m.episodes.__class__(1, 60 if kind == "random" else 400))
+    if kind == "random":  # and with the potential-based shaping, which needs the state left
+        m = m.replace(reward=dataclasses.replace(m.reward, shaping_k=0.5))
     actions = seeded_actions(m, kind, m.episodes.max_steps)
     rec, loop = loop_transitions(m, actions, tmp_path)
     stats, roll = rollout_transitions(m, actions)
@@ -285,3 +289,19 @@ def test_the_projection_is_the_exact_qp_solution(monkeypatch):
     g_bad[0, 0, 0], g_bad[0, 1, 0] = 1.0, -1.0
     _, ok_bad = project(g_bad, np.array([[1.0, 0.0]]), np.zeros((1, 2)))
     assert not ok_bad.any()
+
+
+def test_shaping_adds_the_potential_difference():
+    m = make_mission("connectivity")
+    k, gamma = 0.5, m.td3.gamma
+    shaped = Task(m.replace(reward=dataclasses.replace(m.reward, shaping_k=k)))
+    prev = m.starts
+    nxt = m.starts.copy()
+    nxt[:, :2] += 0.1 * (m.goals - m.starts[:, :2])  # a tenth of the way to the goals
+    d = lambda s: np.linalg.norm(s[:, :2] - m.goals, axis=1).sum()  # noqa: E731
+    plain = Task(m).outcome(nxt, 3).reward
+    np.testing.assert_allclose(
+        shaped.outcome(nxt, 3, prev).reward, plain + gamma * (-k * d(nxt)) - (-k * d(prev))
+    )
+    with pytest.raises(ValueError, match="prev"):
+        shaped.outcome(nxt, 3)

@@ -149,9 +149,9 @@ def test_observation_layout_by_hand():
     from flightlab.observation import obs_dim, observe, scale_m
 
     m = make_mission("obstacles")  # 2 agents, 3 obstacles
-    assert obs_dim(m) == 8 * 2 + 2 + 2 * 2 * 3
+    assert obs_dim(m) == 8 * 2 + 2 + 2 * 2 * 3 + 1  # + the step: the reward charges for time
     s = np.array([[0.0, 0.4, np.pi / 2], [-1.6, -0.4, 0.0]])
-    o = observe(m, s)
+    o = observe(m, s, 75)
     L = scale_m(m)
     assert o.shape == (obs_dim(m),)
     np.testing.assert_allclose(o[0:2], np.array([1.6, 0.0]) / L, atol=1e-6)  # goal offset, world
@@ -163,6 +163,12 @@ def test_observation_layout_by_hand():
     np.testing.assert_allclose(
         o[18:20], np.array([-0.6, 0.0]) / L, atol=1e-6
     )  # agent 0 -> obstacle 0
+
+    np.testing.assert_allclose(o[-1], 1.0 - 75 / m.episodes.max_steps, atol=1e-6)  # budget left
+    untimed = m.replace(reward=dataclasses.replace(m.reward, c_t=0.0))
+    assert observe(untimed, s).shape == (obs_dim(m) - 1,)
+    with pytest.raises(ValueError, match="t_step"):
+        observe(m, s)
 
 
 def test_flat_adam_matches_torch_adam():

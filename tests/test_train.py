@@ -291,3 +291,21 @@ def test_expert_speed_spread_scales_each_agent_per_episode():
     np.testing.assert_array_equal(e.scale, s0)  # seeded by episode
     far = np.linalg.norm(e.desired_velocity(m.starts), axis=-1)  # 1.5 m away: top speed
     np.testing.assert_allclose(far, 0.5 * s0, rtol=1e-6)
+
+
+def test_the_deterministic_actor_is_evaluated_after_every_batch(tmp_path):
+    m = tiny_mission()
+    m = m.replace(training=dataclasses.replace(m.training, batch_episodes=2, eval_episodes=3))
+    t = Trainer(m, "rl", 0, tmp_path / "t")
+    result = t.run(episodes=6)
+    evals = [json.loads(x) for x in (tmp_path / "t" / "evals.jsonl").read_text().splitlines()]
+    assert [e["batch"] for e in evals] == [1, 2, 3]
+    assert [e["episodes"] for e in evals] == [2, 4, 6]
+    s = result.summary
+    assert s["last_eval_success_rate"] == evals[-1]["success_rate"]
+    # The best actor kept is the best evaluated one; the final figure is the last actor's.
+    assert s["best_batch_score"][0] == max(e["success_rate"] for e in evals)
+    # The same seeded starts at every evaluation: an actor evaluated twice scores the same.
+    chain = t._chain()
+    again = [t._evaluate(chain, 6)["return"] for _ in range(2)]
+    assert again[0] == again[1] == evals[-1]["return"]

@@ -156,8 +156,13 @@ class Training:
     n_envs: int = spec(4, lo=1, hi=256)
     #: Episodes per flight batch; the policy and the CBF change only between batches.
     batch_episodes: int = spec(20, lo=1)
-    #: Deterministic evaluation episodes at the end of training.
+    #: Deterministic evaluation episodes, after every ``eval_every`` batches and at the end.
     eval_episodes: int = spec(20, lo=1)
+    #: Batches between evaluations of the deterministic actor during training (0: only at the
+    #: end). Each flies ``eval_episodes`` from the same seeded ``eval_start_*`` starts, through
+    #: the arm's chain, and goes to ``evals.jsonl``; the best evaluated actor is kept beside the
+    #: last one.
+    eval_every: int = spec(1, lo=0)
     #: Expert episodes recorded as P_dem for the initial learned CBF (arms cbf, cbf+shield).
     demo_episodes: int = spec(10, lo=1)
     #: Start-pose noise of those demonstrations, m and rad.
