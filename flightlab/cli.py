@@ -489,13 +489,19 @@ def cmd_train(args: argparse.Namespace) -> int:
     v = ", ".join(f"{k} {n}" for k, n in s["training_violations"].items() if n) or "none"
     to90 = s["episodes_to_90"]
     reached = f"first reached after {to90} episodes" if to90 is not None else "never reached"
+    e90 = s.get("eval_episodes_to_90")
+    evals = (
+        f"evaluated at 90% or more first after {e90} episodes"
+        if e90 is not None
+        else "no evaluation during training reached 90%"
+    )
     print(
         f"{s['mission']} arm {s['arm']} seed {s['seed']}: {s['episodes']} episodes, {s['steps']} steps, "
         f"{s['updates']} updates, {s['wall_s']:.0f} s\n"
         f"  training violation ticks: {v}\n"
-        f"  evaluation success {s['final_success_rate']:.0%} (best batch's actor "
-        f"{s['best_actor_success_rate']:.0%}); 90% training success {reached}\n"
-        f"  run directory: {out} (checkpoint.pt, episodes.jsonl, summary.json"
+        f"  evaluation success of the last actor {s['final_success_rate']:.0%} (the best kept "
+        f"{s['best_actor_success_rate']:.0%}); {evals}; 90% training success {reached}\n"
+        f"  run directory: {out} (checkpoint.pt, episodes.jsonl, evals.jsonl, summary.json"
         f"{', recording.rrd' if telemetry.path else ''})"
     )
     return errors.EXIT_OK
