@@ -82,13 +82,16 @@ def project(
     for _ in range(iters):
         both = active[:, :, None] & active[:, None, :]
         m = np.where(both, q, eye) + 1e-12 * eye
-        lam = np.linalg.solve(m, np.where(active, rhs, 0.0)[..., None])[..., 0]
+        try:
+            lam = np.linalg.solve(m, np.where(active, rhs, 0.0)[..., None])[..., 0]
+        except np.linalg.LinAlgError:  # dependent active rows in some problem: OSQP's turn
+            return z, np.zeros(k, bool)
         lam = np.where(active, lam, 0.0)
         z = z_ref + (lam[:, None, :] @ g)[:, 0]
         slack = (g @ z[..., None])[..., 0] - b
         broken = slack < -1e-9
         negative = lam < -1e-12
-        ok = ~(broken.any(axis=1) | negative.any(axis=1))
+        ok = ~(broken.any(axis=1) | negative.any(axis=1)) & np.isfinite(z).all(axis=1)
         if ok.all():
             break
         # Drop the rows that pull the wrong way, add the rows still broken.

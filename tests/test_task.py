@@ -289,6 +289,12 @@ def test_the_projection_is_the_exact_qp_solution(monkeypatch):
     g_bad[0, 0, 0], g_bad[0, 1, 0] = 1.0, -1.0
     _, ok_bad = project(g_bad, np.array([[1.0, 0.0]]), np.zeros((1, 2)))
     assert not ok_bad.any()
+    # The same row twice, both broken: a (nearly) singular system, never an exception.
+    g_twice = np.zeros((1, 2, 2))
+    g_twice[0, :, 0] = 1.0
+    z_twice, ok_twice = project(g_twice, np.array([[1.0, 1.0]]), np.zeros((1, 2)))
+    if ok_twice[0]:  # settled: then it is the projection, (1, 0)
+        np.testing.assert_allclose(z_twice[0], [1.0, 0.0], atol=1e-9)
 
 
 def test_shaping_adds_the_potential_difference():
