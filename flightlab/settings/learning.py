@@ -152,8 +152,10 @@ class TD3Config:
 class Training:
     """How ``flightlab train`` flies and learns (see ``flightlab/train.py``)."""
 
-    #: Simulated environments stepped together (vectorised, lockstep).
-    n_envs: int = spec(4, lo=1, hi=256)
+    #: Simulated environments stepped together (vectorised, lockstep; the chain filters them
+    #: batched). The actor changes only between batches, so up to ``batch_episodes`` this
+    #: changes the speed of a run, not what it learns from.
+    n_envs: int = spec(20, lo=1, hi=256)
     #: Episodes per flight batch; the policy and the CBF change only between batches.
     batch_episodes: int = spec(20, lo=1)
     #: Deterministic evaluation episodes, after every ``eval_every`` batches and at the end.
