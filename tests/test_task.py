@@ -311,3 +311,33 @@ def test_shaping_adds_the_potential_difference():
     )
     with pytest.raises(ValueError, match="prev"):
         shaped.outcome(nxt, 3)
+
+
+@pytest.mark.parametrize(("max_iter", "name"), [(200, "osqp blocks"), (1, "second round")])
+def test_the_osqp_stages_behind_the_projection_give_the_single_filter(max_iter, name, monkeypatch):
+    """With the projection off, OSQP's blocks settle the QPs (capped at 1 iteration: the second
+    round, uncapped, does); the result is still the single filter's."""
+    import safety.cbf_batch as cbf_batch
+
+    monkeypatch.setattr(cbf_batch, "PROJECTION_ITERS", 0)
+    monkeypatch.setattr(cbf_batch, "BLOCK_MAX_ITER", max_iter)
+    m = select_chain(make_mission("obstacles"), "cbf")
+    cbf, single = build_chain(m).layers[0], build_chain(m).layers[0]
+    states = near_constraints(m, 80, 6)
+    h, _ = cbf.barrier.evaluate_batch(states)
+    # Well inside the safe set, where no QP is infeasible (an infeasible block makes the whole
+    # problem infeasible, and every environment of it goes to the single filter).
+    states = states[h.min(axis=1) > 0.05]
+    proposals = np.random.default_rng(8).uniform(
+        m.actions.low, m.actions.high, (len(states), m.n_agents, 2)
+    )
+    out = cbf.filter_batch(states, proposals)
+    singles = [single.filter(s, a) for s, a in zip(states, proposals)]
+    batch = cbf._batch
+    assert (
+        batch.projected == 0
+        and batch.solved > 0
+        and batch.block_solves >= (2 if max_iter == 1 else 1)
+    )
+    assert list(out.reason) == [s.reason for s in singles]
+    np.testing.assert_allclose(out.action, [s.action for s in singles], atol=1e-2)
