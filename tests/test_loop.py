@@ -17,26 +17,31 @@ from flightlab.runner import run_flight
 from tests.conftest import ROOT, make_mission
 
 
-def test_loop_and_registry_import_no_backend():
+def assert_imports_load_none(modules, banned):
+    """Importing ``modules`` in a fresh interpreter loads none of ``banned``."""
     code = (
-        "import sys, flightlab.loop, flightlab.runner, drivers; "
-        "bad = [m for m in ('drivers.sim', 'cflib', 'zenoh', 'rerun', 'torch') if m in sys.modules]; "
+        f"import sys, {', '.join(modules)}; "
+        f"bad = [m for m in {tuple(banned)!r} if m in sys.modules]; "
         "print(bad); sys.exit(1 if bad else 0)"
     )
     proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def test_loop_and_registry_import_no_backend():
+    assert_imports_load_none(
+        ("flightlab.loop", "flightlab.runner", "drivers"),
+        ("drivers.sim", "cflib", "zenoh", "rerun", "torch"),
+    )
 
 
 def test_trainer_and_gym_env_import_no_backend():
     """They take their vectorised simulator from the registry (``drivers.create_vec_sim``)."""
     pytest.importorskip("gymnasium")
-    code = (
-        "import sys, flightlab.train, flightlab.gym_env, flightlab.rollout, flightlab.task; "
-        "bad = [m for m in ('drivers.sim', 'cflib', 'zenoh', 'rerun') if m in sys.modules]; "
-        "print(bad); sys.exit(1 if bad else 0)"
+    assert_imports_load_none(
+        ("flightlab.train", "flightlab.gym_env", "flightlab.rollout", "flightlab.task"),
+        ("drivers.sim", "cflib", "zenoh", "rerun"),
     )
-    proc = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
-    assert proc.returncode == 0, proc.stdout + proc.stderr
 
 
 class InterruptAt(GoToGoal):
