@@ -41,12 +41,13 @@ from flightlab.demos import record_demos
 from flightlab.errors import ConfigError, DataError
 from flightlab.learned_policy import CHECKPOINT_VERSION, load_training_checkpoint, torch_save_atomic
 from flightlab.mission import Episodes, Mission
+from flightlab.policies import goto_action
 from flightlab.records import load_records, write_json_atomic
 from flightlab.rollout import BatchRollout, Step
 from flightlab.settings.learning import TD3Config
 from flightlab.settings.safety import CbfLayer, ShieldLayer
 from flightlab.task import Task
-from flightlab.td3 import TD3, ExplorationNoise, ReplayBuffer, from_action, to_action
+from flightlab.td3 import TD3, ExplorationNoise, NStepWriter, ReplayBuffer, from_action, to_action
 from flightlab.telemetry import NullTrainingTelemetry, TrainingTelemetry
 from flightlab.transitions import add_transitions
 from safety.chain import ARMS, build_chain, select_chain
@@ -122,6 +123,11 @@ class Trainer:
         self.best_score: tuple[float, float] = (-1.0, -float("inf"))
         #: The deterministic evaluations during training (``evals.jsonl``).
         self.evals: list[dict[str, Any]] = []
+        #: Success rate of go-to-goal through the arm's current chain from the evaluation starts
+        #: (:meth:`goto_through_chain`); None before the first check.
+        self.goto_rate: float | None = None
+        #: The metrics of the last gradient update (for the progress line).
+        self.last_metrics: dict[str, float] = {}
         #: Shows finished episodes and every fit of the learned CBF (``flightlab train --rerun``).
         self.telemetry: TrainingTelemetry = NullTrainingTelemetry()
 
@@ -208,6 +214,7 @@ class Trainer:
                 "best_actor": self.best_actor,
                 "best_score": list(self.best_score),
                 "n_evals": len(self.evals),
+                "goto_rate": self.goto_rate,
                 "window_states": None
                 if self.window is None or not len(self.window)
                 else torch.from_numpy(self.window.states.copy()),
@@ -248,6 +255,7 @@ class Trainer:
                 "replay only when it is on from the start); resume with the run's own setting",
             )
         self.best_actor = d.get("best_actor")
+        self.goto_rate = d.get("goto_rate")
         self.best_score = tuple(d.get("best_score", (-1.0, -float("inf"))))  # type: ignore[assignment]
         if d.get("window_states") is not None:
             self.window_init = (d["window_states"].numpy(), d["window_actions"].numpy())
@@ -301,6 +309,8 @@ class Trainer:
             starts = self._starts(n, chain, rng, t.eval_start_noise_m, t.eval_start_heading_rad)
         sim = create_vec_sim("sim", m, n_envs, seed=int(self.rng.integers(2**31)))
         actor = self.agent.inference_actor()
+        learn_per_step = record and explore and t.update_schedule == "step"
+        owed = 0.0  # updates due but not yet run (td3.utd per environment step)
         noise = ExplorationNoise(
             self.cfg.exploration_noise,
             self.cfg.exploration_correlation,
@@ -308,6 +318,7 @@ class Trainer:
             self.rng,
         )
         states_log, actions_log = [], []
+        writer = NStepWriter(self.buffer, self.cfg.n_step, self.cfg.gamma, n_envs)
 
         def act(obs: np.ndarray, envs: np.ndarray) -> np.ndarray:
             if explore and self.total_steps < self.cfg.learning_starts:
@@ -320,17 +331,25 @@ class Trainer:
             return to_action(a, low, high)
 
         def on_step(s: Step) -> None:
-            self.buffer.add(
+            nonlocal actor, owed
+            writer.add(
+                s.envs,
                 s.obs,
                 from_action(s.executed, low, high),
                 from_action(s.proposed, low, high),
                 s.reward,
                 s.next_obs,
                 s.terminated.astype(np.float32),
+                s.terminated | s.truncated,
             )
             states_log.append(s.state)
             actions_log.append(s.executed)
             self.total_steps += len(s.envs)
+            if learn_per_step and self._may_learn():
+                owed += self.cfg.utd * len(s.envs)
+                self.last_metrics = self._updates(int(owed)) or self.last_metrics
+                owed -= int(owed)
+                actor = self.agent.inference_actor()
 
         episodes = BatchRollout(self.task, sim, chain).run(starts, act, on_step if record else None)
         if record and states_log and self.window is not None:
@@ -383,6 +402,8 @@ class Trainer:
         if self.window_init is not None:
             self.window.add(*self.window_init)
         chain = self._chain()
+        if self.goto_rate is None:
+            self._check_chain(chain)
         batches_here = 0
         while len(self.episodes) < episodes:
             t0 = time.perf_counter()
@@ -402,21 +423,9 @@ class Trainer:
             ):
                 self.best_score = score
                 self.best_actor = {k: v.clone() for k, v in self.agent.actor.state_dict().items()}
-            metrics: dict[str, float] = {}
-            if (
-                self.total_steps >= self.cfg.learning_starts
-                and len(self.buffer) >= self.cfg.batch_size
-            ):
-                n_updates = int(self.cfg.utd * (self.total_steps - steps_before))
-                for _ in range(n_updates):
-                    metrics = self.agent.update(
-                        self.buffer.sample(
-                            self.cfg.batch_size,
-                            self.rng,
-                            self.cfg.learn_from,
-                            bc_weights(self.cfg),
-                        )
-                    )
+            metrics = self.last_metrics
+            if self.tcfg.update_schedule == "batch" and self._may_learn():
+                metrics = self._updates(int(self.cfg.utd * (self.total_steps - steps_before)))
             self.batches += 1
             evaluation = None
             if self.tcfg.eval_every and self.batches % self.tcfg.eval_every == 0:
@@ -431,6 +440,7 @@ class Trainer:
             ):
                 self._refit(pending)
                 chain = self._chain(pending)
+                self._check_chain(chain)
                 refit = True
             self.wall_s += time.perf_counter() - t0
             with signals.deferred():  # an interrupt ends the run between batches, not inside one
@@ -447,6 +457,49 @@ class Trainer:
             if stop_after_batches is not None and batches_here >= stop_after_batches:
                 break
         return self.finish()
+
+    def goto_through_chain(self, chain: SafetyChain) -> float:
+        """Success rate of go-to-goal (``policy.k_v``, ``policy.k_omega``) flown through ``chain``
+        from the evaluation starts: how much of the task the chain lets through. A learned CBF
+        whose safe set misses the relative positions a mission passes through holds the agents
+        back whatever the policy proposes (more ``training.demo_episodes`` widen it)."""
+        m = self.base
+        n = self.tcfg.eval_episodes
+        t = self.tcfg
+        starts = self._starts(
+            n, chain, self._eval_rng(), t.eval_start_noise_m, t.eval_start_heading_rad
+        )
+        sim = create_vec_sim("sim", m, min(t.n_envs, n), seed=self.seed)
+        low, high = m.actions.low, m.actions.high
+
+        def act(obs: np.ndarray, envs: np.ndarray) -> np.ndarray:
+            return goto_action(sim.state[envs], m.goals, m.policy.k_v, m.policy.k_omega, low, high)
+
+        episodes = BatchRollout(self.task, sim, chain).run(starts, act)
+        return float(np.mean([e["success"] for e in episodes]))
+
+    def _check_chain(self, chain: SafetyChain) -> None:
+        self.goto_rate = self.goto_through_chain(chain)
+        self.progress(
+            f"[{self.arm} seed {self.seed}] go-to-goal through the chain (CBF fit {self.refits}): "
+            f"{self.goto_rate:.0%} of the evaluation starts reach the goals"
+        )
+
+    def _may_learn(self) -> bool:
+        return (
+            self.total_steps >= self.cfg.learning_starts and len(self.buffer) >= self.cfg.batch_size
+        )
+
+    def _updates(self, n: int) -> dict[str, float]:
+        """``n`` TD3 updates on mini-batches from the replay; the last one's metrics."""
+        metrics: dict[str, float] = {}
+        for _ in range(n):
+            metrics = self.agent.update(
+                self.buffer.sample(
+                    self.cfg.batch_size, self.rng, self.cfg.learn_from, bc_weights(self.cfg)
+                )
+            )
+        return metrics
 
     def _evaluate(self, chain: SafetyChain, episodes: int) -> dict[str, Any]:
         """The deterministic actor on ``eval_episodes`` seeded perturbed starts (the same starts
@@ -577,6 +630,9 @@ class Trainer:
                 (e["episodes"] for e in self.evals if e["success_rate"] >= 0.9), None
             ),
             "last_eval_success_rate": self.evals[-1]["success_rate"] if self.evals else None,
+            # Go-to-goal through the final chain (goto_through_chain): below 1, the chain itself
+            # keeps some evaluation starts from their goals.
+            "goto_through_chain": self.goto_rate,
             "wall_s": self.wall_s,
         }
         write_json_atomic(self.out_dir / "summary.json", summary)

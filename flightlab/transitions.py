@@ -16,7 +16,7 @@ import numpy as np
 
 from flightlab.mission import Mission
 from flightlab.task import Task
-from flightlab.td3 import ReplayBuffer, from_action
+from flightlab.td3 import NStepWriter, ReplayBuffer, from_action
 
 
 def add_transitions(buffer: ReplayBuffer, mission: Mission, rec: Any) -> int:
@@ -33,7 +33,7 @@ def add_transitions(buffer: ReplayBuffer, mission: Mission, rec: Any) -> int:
     s, s2 = rec.state[a_rows], rec.state[b_rows]
     task = Task(mission)
     out = task.outcome(s2, rec.step[b_rows], s)
-    buffer.add(
+    rows = (
         task.observe(s, rec.step[a_rows]),
         from_action(rec.executed[a_rows], low, high),
         from_action(np.nan_to_num(rec.proposed[a_rows]), low, high),
@@ -41,4 +41,15 @@ def add_transitions(buffer: ReplayBuffer, mission: Mission, rec: Any) -> int:
         task.observe(s2, rec.step[b_rows]),
         out.terminated.astype(np.float32),
     )
+    cfg = mission.td3
+    if cfg.n_step == 1:
+        buffer.add(*rows)
+        return len(a_rows)
+    # n-step transitions: a run of consecutive transitions ends where the episode does, or where
+    # a tick without an executed action interrupts it.
+    last = np.append(b_rows[:-1] != a_rows[1:], True) | out.terminated
+    writer = NStepWriter(buffer, cfg.n_step, cfg.gamma, 1)
+    env = np.zeros(1, int)
+    for k in range(len(a_rows)):
+        writer.add(env, *(r[k : k + 1] for r in rows), last[k : k + 1])
     return len(a_rows)

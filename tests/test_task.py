@@ -16,7 +16,7 @@ from flightlab.records import load_records
 from flightlab.rollout import BatchRollout
 from flightlab.runner import run_flight
 from flightlab.task import GOAL, OUTSIDE, RUNNING, TRUNCATED, Task
-from flightlab.td3 import ReplayBuffer, from_action
+from flightlab.td3 import NStepWriter, ReplayBuffer, from_action
 from flightlab.transitions import add_transitions
 from safety.chain import build_chain, select_chain
 from safety.shield import PredictiveShield
@@ -152,6 +152,20 @@ def test_every_path_gives_the_same_transitions(kind, ending, tmp_path):
     mine["executed"] = from_action(loop["executed"], m.actions.low, m.actions.high)
     # The replay buffer stores float32.
     assert_same_transitions(mine, recorded, "loop vs recorded flight", atol=1e-4)
+    # n-step transitions: the recorded flight's and the rollout's steps fold the same way.
+    m3 = m.replace(td3=dataclasses.replace(m.td3, n_step=3))
+    from_rec, from_roll = (ReplayBuffer(1000, Task(m).obs_dim, 2 * m.n_agents) for _ in "ab")
+    n3 = add_transitions(from_rec, m3, rec)
+    writer = NStepWriter(from_roll, 3, m3.td3.gamma, 1)
+    done = roll["terminated"] | roll["truncated"]
+    for k in range(len(done)):
+        row = [roll[c][k : k + 1] for c in ("obs", "executed", "executed", "reward", "next_obs")]
+        row[1] = row[2] = from_action(row[1], m.actions.low, m.actions.high)
+        writer.add(np.zeros(1, int), *row, roll["terminated"][k : k + 1], done[k : k + 1])
+    assert n3 == n == len(from_roll)
+    for c in ("obs", "reward", "next_obs", "terminated", "steps"):
+        np.testing.assert_allclose(getattr(from_rec, c)[:n], getattr(from_roll, c)[:n], atol=1e-4)
+    assert from_rec.steps[:n].max() == 3 and from_rec.steps[n - 1] == 1
 
 
 def test_the_task_ends_episodes_by_its_rules():

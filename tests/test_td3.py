@@ -13,6 +13,7 @@ from flightlab.settings.learning import TD3Config
 from flightlab.td3 import (
     TD3,
     Batch,
+    NStepWriter,
     ReferenceTD3,
     ReplayBuffer,
     TwinCritic,
@@ -49,6 +50,49 @@ def test_target_is_reward_plus_discounted_min_of_target_critics(learner):
     torch.testing.assert_close(agent.target(b), expected)
     # Terminal transitions do not bootstrap.
     torch.testing.assert_close(agent.target(b)[b.terminated == 1], b.reward[b.terminated == 1])
+
+
+@LEARNERS
+def test_n_step_targets_discount_by_gamma_to_the_steps(learner):
+    cfg = dataclasses.replace(TD3Config(), hidden=(8,), policy_noise=0.0, gamma=0.9)
+    agent = learner(3, 2, cfg, seed=1)
+    steps = torch.tensor([1, 3, 2, 3, 1, 3, 3, 2], dtype=torch.float32)
+    b = tiny_batch(terminated=torch.tensor([0, 1, 0, 0, 1, 0, 0, 0], dtype=torch.float32))
+    b = b._replace(steps=steps)
+    with torch.no_grad():
+        q = agent.critic_target(b.next_obs, agent.actor_target(b.next_obs))
+        expected = b.reward + 0.9**steps * (1 - b.terminated) * torch.minimum(q[0], q[1])
+    torch.testing.assert_close(agent.target(b), expected)
+    agent.update(b)  # the update takes the same target (the compiled path included)
+
+
+def test_n_step_writer_folds_each_episode_up_to_its_end():
+    gamma, n = 0.9, 3
+    buf = ReplayBuffer(100, 1, 1)
+    writer = NStepWriter(buf, n, gamma, n_envs=2)
+    # Env 0 flies 5 steps and ends terminated; env 1 flies 2 steps and ends truncated. The
+    # observation is the step index, the reward 10 * env + step.
+    lengths, ends_terminal = [5, 2], [True, False]
+    for t in range(5):
+        envs = np.array([e for e in (0, 1) if t < lengths[e]])
+        obs = np.full((len(envs), 1), t, np.float32)
+        reward = 10.0 * envs + t
+        done = np.array([t == lengths[e] - 1 for e in envs])
+        term = np.array([d and ends_terminal[e] for d, e in zip(done, envs)], np.float32)
+        writer.add(envs, obs, obs[:, :1], obs[:, :1], reward, obs + 1, term, done)
+    assert len(buf) == 7
+    for e, length in enumerate(lengths):
+        for t in range(length):
+            k = min(n, length - t)
+            ret = sum(gamma**i * (10.0 * e + t + i) for i in range(k))
+            rows = [
+                i for i in range(len(buf)) if buf.obs[i, 0] == t and abs(buf.reward[i] - ret) < 1e-4
+            ]
+            assert len(rows) == 1, (e, t)
+            i = rows[0]
+            assert buf.steps[i] == k
+            assert buf.next_obs[i, 0] == t + k
+            assert buf.terminated[i] == float(ends_terminal[e] and t + k == length)
 
 
 @LEARNERS

@@ -15,8 +15,10 @@ import yaml
 
 from flightlab.cli import main
 from flightlab.errors import ConfigError
+from flightlab.mission import mission_from_data
 from flightlab.train import Trainer
-from tests.conftest import ROOT, make_mission, mission_data
+from safety.chain import build_chain, select_chain
+from tests.conftest import ROOT, make_mission, mission_data, ring_data
 
 TINY = {
     "td3": {"hidden": [16, 16], "batch_size": 32, "learning_starts": 50, "utd": 0.5},
@@ -309,3 +311,38 @@ def test_the_deterministic_actor_is_evaluated_after_every_batch(tmp_path):
     chain = t._chain()
     again = [t._evaluate(chain, 6)["return"] for _ in range(2)]
     assert again[0] == again[1] == evals[-1]["return"]
+
+
+@pytest.mark.parametrize("schedule", ["batch", "step"])
+def test_the_update_schedule_decides_which_actor_flies(tmp_path, schedule):
+    # No exploration noise and no warm-up: every stored proposal is the flying actor's output.
+    m = tiny_mission()
+    m = m.replace(
+        td3=dataclasses.replace(m.td3, exploration_noise=0.0, learning_starts=0, utd=1.0),
+        training=dataclasses.replace(m.training, update_schedule=schedule, replay_demos=False),
+    )
+    t = Trainer(m, "rl", 0, tmp_path / "t")
+    before = t.agent.inference_actor()
+    t.run(episodes=2)
+    n = len(t.buffer)
+    steps = t.total_steps
+    # utd 1: one update per step flown (under ``step``, from the step that fills a mini-batch).
+    assert steps - m.td3.batch_size <= t.agent.n_updates <= steps
+    proposed = t.buffer.proposed[:n]
+    first = before(t.buffer.obs[:n])
+    # The first step is flown by the initial actor under both schedules.
+    np.testing.assert_allclose(proposed[:2], first[:2], atol=1e-5)
+    if schedule == "batch":  # the actor is fixed while the batch flies
+        np.testing.assert_allclose(proposed, first, atol=1e-5)
+    else:  # every later step flies the actor updated after the step before
+        assert np.abs(proposed[-2:] - first[-2:]).max() > 1e-3
+
+
+def test_goto_through_the_chain_measures_what_the_chain_lets_through(tmp_path):
+    data = ring_data(8, episodes={"count": 1, "max_steps": 200})
+    data["safety"]["chain"][0]["circulation_gain"] = 0.0  # the ring deadlocks in the CBF
+    data["training"] = {"eval_episodes": 2, "eval_start_noise_m": 0.0}
+    m = mission_from_data(data)
+    t = Trainer(m, "rl", 0, tmp_path / "t")
+    assert t.goto_through_chain(build_chain(select_chain(m, "none"))) == 1.0
+    assert t.goto_through_chain(build_chain(select_chain(m, "cbf"))) == 0.0

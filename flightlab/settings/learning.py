@@ -113,6 +113,11 @@ class TD3Config:
     buffer_size: int = spec(200_000, lo=1)
     #: Environment steps of uniformly random actions before learning starts.
     learning_starts: int = spec(5_000, lo=0)
+    #: Steps n of the n-step return the critic learns from: r_t + gamma r_(t+1) + ... +
+    #: gamma^(n-1) r_(t+n-1) + gamma^n Q'(s_(t+n)), fewer steps where the episode ends first. It
+    #: carries the goal's reward n steps back per update instead of one (slightly biased
+    #: towards the exploring policy's returns). 1: TD3's one-step target.
+    n_step: int = spec(1, lo=1, hi=64)
     #: Gradient updates per environment step (update-to-data ratio).
     utd: float = spec(1.0, lo=0.0, hi=64.0)
     #: Which action of a stored transition the critic learns Q of: ``executed`` (after the
@@ -153,9 +158,14 @@ class Training:
     """How ``flightlab train`` flies and learns (see ``flightlab/train.py``)."""
 
     #: Simulated environments stepped together (vectorised, lockstep; the chain filters them
-    #: batched). The actor changes only between batches, so up to ``batch_episodes`` this
-    #: changes the speed of a run, not what it learns from.
+    #: batched).
     n_envs: int = spec(20, lo=1, hi=256)
+    #: When the gradient updates run: ``batch`` (after each flight batch, ``td3.utd`` per step
+    #: it flew; the actor is fixed while a batch flies, as between real flight batches) or
+    #: ``step`` (after every step of the ``n_envs`` environments, ``td3.utd`` per environment
+    #: step, and the next step flies the updated actor: simulation only, the schedule of
+    #: stable-baselines3 and cleanrl).
+    update_schedule: Literal["batch", "step"] = "batch"
     #: Episodes per flight batch; the policy and the CBF change only between batches.
     batch_episodes: int = spec(20, lo=1)
     #: Deterministic evaluation episodes, after every ``eval_every`` batches and at the end.

@@ -25,11 +25,12 @@ Example::
 from __future__ import annotations
 
 from flightlab.td3.actions import ExplorationNoise, from_action, to_action
-from flightlab.td3.buffer import Batch, ReplayBuffer
+from flightlab.td3.buffer import Batch, NStepWriter, ReplayBuffer
 from flightlab.td3.fast import TD3
 from flightlab.td3.reference import Actor, InferenceActor, ReferenceTD3, TwinCritic
 
 __all__ = [
+    "NStepWriter",
     "TD3",
     "Actor",
     "Batch",

@@ -37,6 +37,14 @@ class Batch(NamedTuple):
     #: ``td3.demo_bc`` on the expert's demonstrations); filled only when that term is on.
     executed: torch.Tensor | None = None
     bc_weight: torch.Tensor | None = None
+    #: Steps k from s to s' (``td3.n_step`` transitions: r is the discounted sum of k rewards and
+    #: the target bootstraps with gamma^k); None: one step each.
+    steps: torch.Tensor | None = None
+
+    def discount(self, gamma: float) -> torch.Tensor:
+        """gamma^k (1 - terminated): the weight of Q'(s') in the target."""
+        g = gamma if self.steps is None else gamma**self.steps
+        return g * (1.0 - self.terminated)
 
 
 class ReplayBuffer:
@@ -47,11 +55,11 @@ class ReplayBuffer:
     about 60 us as six gathers from six arrays, and about 15 us as one.
     """
 
-    _FIELDS = ("obs", "next_obs", "action", "proposed", "reward", "terminated")
+    _FIELDS = ("obs", "next_obs", "action", "proposed", "reward", "terminated", "steps")
 
     def __init__(self, capacity: int, obs_dim: int, act_dim: int) -> None:
         self.capacity = int(capacity)
-        widths = (obs_dim, obs_dim, act_dim, act_dim, 1, 1)
+        widths = (obs_dim, obs_dim, act_dim, act_dim, 1, 1, 1)
         self._rows = np.zeros((capacity, sum(widths)), np.float32)
         self._cols: dict[str, slice] = {}
         start = 0
@@ -64,6 +72,7 @@ class ReplayBuffer:
         self.proposed = self._rows[:, self._cols["proposed"]]
         self.reward = self._rows[:, self._cols["reward"].start]
         self.terminated = self._rows[:, self._cols["terminated"].start]
+        self.steps = self._rows[:, self._cols["steps"].start]
         self.pos = 0
         self.full = False
         #: Rows ``[0, protected)`` are kept for good: the ring wraps around after them.
@@ -89,11 +98,15 @@ class ReplayBuffer:
         reward: np.ndarray,
         next_obs: np.ndarray,
         terminated: np.ndarray,
+        steps: np.ndarray | int = 1,
     ) -> None:
-        """Add a batch of transitions (leading dimension: environments), in order."""
+        """Add a batch of transitions (leading dimension: environments), in order; ``steps``:
+        how many steps each spans (:class:`NStepWriter`)."""
         k = len(obs)
         block = np.empty((k, self._rows.shape[1]), np.float32)
-        for name, value in zip(self._FIELDS, (obs, next_obs, action, proposed, reward, terminated)):
+        steps = np.broadcast_to(np.asarray(steps, np.float32), (k,))
+        values = (obs, next_obs, action, proposed, reward, terminated, steps)
+        for name, value in zip(self._FIELDS, values):
             block[:, self._cols[name]] = np.asarray(value, np.float32).reshape(k, -1)
         done = 0
         while done < k:  # one copy per stretch of rows up to the end of the ring
@@ -125,6 +138,9 @@ class ReplayBuffer:
             changed = ((executed - proposed).abs().amax(dim=1) > 1e-6).float()
             demo = torch.from_numpy(idx < self.protected).float()
             extra = (executed, bc[0] * changed + bc[1] * demo)
+        if not extra:
+            extra = (None, None)
+        steps = rows[:, c["steps"].start]
         return Batch(
             rows[:, c["obs"]],
             executed if action == "executed" else proposed,
@@ -132,6 +148,7 @@ class ReplayBuffer:
             rows[:, c["next_obs"]],
             rows[:, c["terminated"].start],
             *extra,
+            steps=None if bool((steps == 1.0).all()) else steps,
         )
 
     def state_dict(self) -> dict:
@@ -149,9 +166,69 @@ class ReplayBuffer:
                 f"{self.capacity} x {self.obs.shape[1:]}"
             )
         for key in self._FIELDS:
+            if key == "steps" and key not in d:  # saved before n-step transitions: one step
+                self.steps[:n] = 1.0
+                continue
             v = d[key]
             getattr(self, key)[:n] = v.numpy() if isinstance(v, torch.Tensor) else v
         self.pos, self.full = int(d["pos"]), bool(d["full"])
         self.protected = int(d.get("protected", 0))
         if self.full and n < self.capacity:  # a larger buffer than the saved one: not full yet
             self.pos, self.full = n, False
+
+
+class NStepWriter:
+    """Folds each environment's steps into n-step transitions for a :class:`ReplayBuffer`.
+
+    The transition from step t holds s_t, a_t (executed and proposed), the discounted sum
+    r_t + gamma r_(t+1) + ... + gamma^(k-1) r_(t+k-1), s' = s_(t+k) and whether s_(t+k) is
+    terminal, with k = n, or fewer where the episode ended (terminated or truncated) first. The
+    critic's target is then r + gamma^k (1 - terminated) Q'(s'). With n = 1 every step is written
+    as it comes.
+
+    Example::
+
+        writer = NStepWriter(buffer, n=3, gamma=0.99, n_envs=20)
+        writer.add(envs, obs, executed, proposed, reward, next_obs, terminated, done)
+    """
+
+    def __init__(self, buffer: ReplayBuffer, n: int, gamma: float, n_envs: int) -> None:
+        self.buffer = buffer
+        self.n = int(n)
+        self.gamma = float(gamma)
+        self._queue: list[list[tuple]] = [[] for _ in range(n_envs)]
+
+    def add(
+        self,
+        envs: np.ndarray,
+        obs: np.ndarray,
+        action: np.ndarray,
+        proposed: np.ndarray,
+        reward: np.ndarray,
+        next_obs: np.ndarray,
+        terminated: np.ndarray,
+        done: np.ndarray,
+    ) -> None:
+        """One step of the environments ``envs``; ``done``: where their episode ended."""
+        if self.n == 1:
+            self.buffer.add(obs, action, proposed, reward, next_obs, terminated)
+            return
+        rows: list[tuple] = []
+        for k, e in enumerate(envs):
+            queue = self._queue[e]
+            queue.append((obs[k], action[k], proposed[k], float(reward[k])))
+            if done[k]:
+                while queue:  # the episode's last steps, each up to its end
+                    rows.append(self._fold(queue, next_obs[k], terminated[k]))
+                    queue.pop(0)
+            elif len(queue) == self.n:
+                rows.append(self._fold(queue, next_obs[k], 0.0))
+                queue.pop(0)
+        if rows:
+            cols = list(zip(*rows))
+            self.buffer.add(*(np.stack(c) for c in cols[:6]), steps=np.array(cols[6]))
+
+    def _fold(self, queue: list[tuple], next_obs: np.ndarray, terminated: float) -> tuple:
+        ret = sum(self.gamma**i * r for i, (*_, r) in enumerate(queue))
+        obs, action, proposed, _ = queue[0]
+        return (obs, action, proposed, ret, next_obs, float(terminated), len(queue))

@@ -167,7 +167,7 @@ class TD3(ReferenceTD3):
                 -1.0, 1.0
             )
             q_next = self.critic_target(batch.next_obs, next_action).min(dim=0).values
-            return batch.reward + cfg.gamma * (1.0 - batch.terminated) * q_next
+            return batch.reward + batch.discount(cfg.gamma) * q_next
 
     def update(self, batch: Batch) -> dict[str, float]:
         """:meth:`ReferenceTD3.update`, with the exact derivatives of its two losses written out
@@ -219,7 +219,7 @@ class TD3(ReferenceTD3):
             batch.action,
             batch.reward,
             batch.next_obs,
-            batch.terminated,
+            batch.discount(cfg.gamma),
             torch.randn_like(batch.action),
             critic_sizes,
             self.actor_opt.next_step_sizes() if with_actor else critic_sizes,
@@ -242,7 +242,7 @@ class TD3(ReferenceTD3):
         action: torch.Tensor,
         reward: torch.Tensor,
         next_obs: torch.Tensor,
-        terminated: torch.Tensor,
+        discount: torch.Tensor,
         noise: torch.Tensor,
         critic_sizes: torch.Tensor,
         actor_sizes: torch.Tensor,
@@ -260,7 +260,7 @@ class TD3(ReferenceTD3):
         ct = _split(self._critic_target_flat, self._critic_shapes)
         n = len(ct) // 2
         q_next = critic_forward_from(ct[:n], ct[n:], next_obs, next_action.clamp(-1.0, 1.0), True)
-        y = reward + cfg.gamma * (1.0 - terminated) * q_next.min(dim=0).values
+        y = reward + discount * q_next.min(dim=0).values
         c = _split(self._critic_flat, self._critic_shapes)
         grads, per_critic, q = critic_grads_from(c[:n], c[n:], obs, action, y, fused=True)
         self.critic_opt.functional_step(torch.cat([g.reshape(-1) for g in grads]), critic_sizes)

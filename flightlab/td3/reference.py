@@ -136,14 +136,15 @@ class ReferenceTD3:
 
     @torch.no_grad()
     def target(self, batch: Batch) -> torch.Tensor:
-        """y = r + gamma (1 - terminated) min_i Q'_i(s', pi'(s') + clip(N(0, sigma~), -c, c))."""
+        """y = r + gamma^k (1 - terminated) min_i Q'_i(s', pi'(s') + clip(N(0, sigma~), -c, c)),
+        k = 1, or the steps of an n-step transition (``batch.steps``)."""
         cfg = self.cfg
         noise = (torch.randn_like(batch.action) * cfg.policy_noise).clamp(
             -cfg.noise_clip, cfg.noise_clip
         )
         next_action = (self.actor_target(batch.next_obs) + noise).clamp(-1.0, 1.0)
         q_next = self.critic_target(batch.next_obs, next_action).min(dim=0).values
-        return batch.reward + cfg.gamma * (1.0 - batch.terminated) * q_next
+        return batch.reward + batch.discount(cfg.gamma) * q_next
 
     def actor_loss(self, batch: Batch) -> torch.Tensor:
         """-mean_b Q_1(s, pi(s)), plus the optional terms of ``td3``:
