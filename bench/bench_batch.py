@@ -32,8 +32,8 @@ import numpy as np
 import torch
 
 from flightlab.mission import load_mission
-from flightlab.train import Trainer, arm_mission
-from safety.chain import build_chain, select_chain
+from flightlab.train import Trainer
+from safety.chain import arm_mission, build_chain, select_chain
 from safety.layers import BatchChainResult, SafetyChain
 
 ROOT = Path(__file__).resolve().parent.parent

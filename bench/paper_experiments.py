@@ -153,38 +153,44 @@ def seed_plots(out: Path, runs: list[dict]) -> list[Path]:
     return paths
 
 
+def pct(x: float | None) -> str:
+    return "-" if x is None else f"{x:.0%}"
+
+
 def table(runs: list[dict]) -> str:
+    """Per experiment and arm, over its seeds: violation ticks during training (mean), and the
+    deterministic actor's evaluations (20 seeded perturbed starts): the last actor of each seed,
+    the best evaluated one, and the first evaluation at 90 % or more."""
     lines = [
-        "| experiment | arm | collision | connectivity | obstacle | boundary | episodes with a violation | final success (last / best actor) | episodes to 90 % | training success, last quarter | wall time |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "| experiment | arm | violation ticks: collision / connectivity / obstacle / boundary | episodes with a violation | last actor, per seed | seeds at >= 90 % at the end | first evaluation at >= 90 % (episode), per seed | best actor, per seed | go-to-goal through the final chain | wall time |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name in EXPERIMENTS:
         for arm in ARMS:
-            mine = [r for r in runs if r["mission"] == name and r["arm"] == arm]
+            mine = sorted(
+                (r for r in runs if r["mission"] == name and r["arm"] == arm),
+                key=lambda r: r["seed"],
+            )
             if not mine:
                 continue
-            v = {
-                k: np.mean([r["training_violations"][k] for r in mine])
+            v = [
+                f"{np.mean([r['training_violations'][k] for r in mine]):.0f}"
                 for k in ("collision", "connectivity", "obstacle", "boundary")
-            }
-            succ = np.mean([r["final_success_rate"] for r in mine])
-            best = np.mean(
-                [r.get("best_actor_success_rate", r["final_success_rate"]) for r in mine]
-            )
-            reached = [r["episodes_to_90"] for r in mine if r["episodes_to_90"] is not None]
-            to90 = (
-                f"{np.mean(reached):.0f} ({len(reached)}/{len(mine)} seeds)"
-                if reached
-                else f"never (0/{len(mine)})"
-            )
+            ]
+            last = [r["final_success_rate"] for r in mine]
+            best = [r.get("best_actor_success_rate", r["final_success_rate"]) for r in mine]
+            first = [r.get("eval_episodes_to_90") for r in mine]
+            goto = [r.get("goto_through_chain") for r in mine]
             wall = np.mean([r["wall_s"] for r in mine])
             bad = np.mean([r["training_violation_episodes"] for r in mine])
-            late = np.mean([late_success(Path(r["run_dir"])) for r in mine])
             n_eps = np.mean([r["episodes"] for r in mine])
             lines.append(
-                f"| {name} | {arm} | {v['collision']:.0f} | {v['connectivity']:.0f} | "
-                f"{v['obstacle']:.0f} | {v['boundary']:.0f} | {bad:.0f} of {n_eps:.0f} | "
-                f"{succ:.0%} / {best:.0%} | {to90} | {late:.0%} | {wall:.0f} s |"
+                f"| {name} | {arm} | {' / '.join(v)} | {bad:.0f} of {n_eps:.0f} | "
+                f"{', '.join(pct(x) for x in last)} | "
+                f"{sum(x >= 0.9 for x in last)} of {len(mine)} | "
+                f"{', '.join('never' if x is None else str(x) for x in first)} | "
+                f"{', '.join(pct(x) for x in best)} | "
+                f"{', '.join(pct(x) for x in goto)} | {wall:.0f} s |"
             )
     return "\n".join(lines)
 
@@ -235,17 +241,13 @@ def per_run(runs: list[dict]) -> str:
     """One line per run: when it first reached 90 %, how many flight batches did, and the
     training success and interventions per quarter of the run (does it keep what it learned?)."""
     lines = [
-        "| experiment | arm | seed | episodes to 90 % | batches at >= 90 % | training success per quarter | interventions per episode, per quarter | final / best actor |",
-        "|---|---|---|---|---|---|---|---|",
+        "| experiment | arm | seed | training episodes to 90 % | evaluations at >= 90 % | evaluation success per quarter | training success per quarter | interventions per episode, per quarter | final / best actor |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in sorted(runs, key=lambda r: (r["mission"], ARMS.index(r["arm"]), r["seed"])):
         eps = [
             json.loads(x) for x in (Path(r["run_dir"]) / "episodes.jsonl").read_text().splitlines()
         ]
-        by_batch: dict[int, list[bool]] = {}
-        for e in eps:
-            by_batch.setdefault(e["batch"], []).append(e["success"])
-        good = sum(np.mean(v) >= 0.9 for v in by_batch.values())
         q = max(1, len(eps) // 4)
         quarters = [eps[i : i + q] for i in range(0, q * 4, q)]
         succ = ", ".join(f"{np.mean([e['success'] for e in x]):.0%}" for x in quarters if x)
@@ -253,9 +255,18 @@ def per_run(runs: list[dict]) -> str:
             f"{np.mean([sum(e['interventions'].values()) for e in x]):.0f}" for x in quarters if x
         )
         to90 = r["episodes_to_90"] if r["episodes_to_90"] is not None else "never"
+        evals_file = Path(r["run_dir"]) / "evals.jsonl"
+        evals = [json.loads(x) for x in evals_file.read_text().splitlines()]
+        qe = max(1, len(evals) // 4)
+        ev_q = ", ".join(
+            f"{np.mean([e['success_rate'] for e in evals[i : i + qe]]):.0%}"
+            for i in range(0, qe * 4, qe)
+            if evals[i : i + qe]
+        )
+        ev_good = sum(e["success_rate"] >= 0.9 for e in evals)
         lines.append(
-            f"| {r['mission']} | {r['arm']} | {r['seed']} | {to90} | {good} of {len(by_batch)} | "
-            f"{succ} | {inter} | {r['final_success_rate']:.0%} / "
+            f"| {r['mission']} | {r['arm']} | {r['seed']} | {to90} | {ev_good} of {len(evals)} | "
+            f"{ev_q} | {succ} | {inter} | {r['final_success_rate']:.0%} / "
             f"{r.get('best_actor_success_rate', r['final_success_rate']):.0%} |"
         )
     return "\n".join(lines)

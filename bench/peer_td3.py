@@ -36,7 +36,8 @@ import torch
 from flightlab.gym_env import FlightlabEnv
 from flightlab.mission import load_mission
 from flightlab.task import GOAL
-from flightlab.train import Trainer, arm_mission
+from flightlab.train import Trainer
+from safety.chain import arm_mission
 
 ROOT = Path(__file__).resolve().parent.parent
 

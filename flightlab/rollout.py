@@ -24,6 +24,7 @@ from typing import Any, NamedTuple, Protocol
 
 import numpy as np
 
+from flightlab.policies import goto_action
 from flightlab.task import GOAL, Task
 from safety.constraints import CONSTRAINT_TYPES, SafeZone
 from safety.layers import PASS, SafetyChain
@@ -178,3 +179,18 @@ class BatchRollout:
             st["steps"] = int(steps[i])
             st["violations"] = {kind: int(violations[kind][i]) for kind in CONSTRAINT_TYPES}
         return stats
+
+
+def goto_success(task: Task, sim: VecPhysics, chain: SafetyChain, starts: np.ndarray) -> float:
+    """Success rate of go-to-goal (the mission's ``policy.k_v``, ``policy.k_omega``) flown through
+    ``chain`` from ``starts``. A learned CBF whose safe set misses the relative positions a
+    mission passes through holds the agents back whatever a policy proposes; this measures it
+    (more ``training.demo_episodes`` widen that set)."""
+    m = task.mission
+    low, high = m.actions.low, m.actions.high
+
+    def act(obs: np.ndarray, envs: np.ndarray) -> np.ndarray:
+        return goto_action(sim.state[envs], m.goals, m.policy.k_v, m.policy.k_omega, low, high)
+
+    episodes = BatchRollout(task, sim, chain).run(starts, act)
+    return float(np.mean([e["success"] for e in episodes]))

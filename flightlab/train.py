@@ -23,7 +23,6 @@ Example::
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import time
@@ -41,36 +40,19 @@ from flightlab.demos import record_demos
 from flightlab.errors import ConfigError, DataError
 from flightlab.learned_policy import CHECKPOINT_VERSION, load_training_checkpoint, torch_save_atomic
 from flightlab.mission import Episodes, Mission
-from flightlab.policies import goto_action
 from flightlab.records import load_records, write_json_atomic
-from flightlab.rollout import BatchRollout, Step
+from flightlab.rollout import BatchRollout, Step, goto_success
 from flightlab.settings.learning import TD3Config
-from flightlab.settings.safety import CbfLayer, ShieldLayer
 from flightlab.task import Task
 from flightlab.td3 import TD3, ExplorationNoise, NStepWriter, ReplayBuffer, from_action, to_action
 from flightlab.telemetry import NullTrainingTelemetry, TrainingTelemetry
+from flightlab.train_figures import batch_line, run_figures
 from flightlab.transitions import add_transitions
-from safety.chain import ARMS, build_chain, select_chain
+from safety.chain import ARMS, arm_mission, build_chain
 from safety.constraints import CONSTRAINT_TYPES
 from safety.layers import SafetyChain
 from safety.learned_aggregate import RuntimeWindow
 from safety.learned_checkpoint import load_checkpoint
-
-
-def arm_mission(mission: Mission, arm: str, cbf_checkpoint: Path | None) -> Mission:
-    """The mission with the arm's chain: none, learned CBF, or learned CBF + shield."""
-    if arm not in ARMS:
-        raise ConfigError("--arm", f"unknown arm {arm!r}; known: {', '.join(ARMS)}")
-    if arm == "rl":
-        return select_chain(mission, "none")
-    mine = {type(s): s for s in mission.safety.chain}
-    cbf = dataclasses.replace(
-        mine.get(CbfLayer, CbfLayer()), barrier="learned", checkpoint=str(cbf_checkpoint)
-    )
-    layers: tuple = (cbf,)
-    if arm == "cbf+shield":
-        layers += (mine.get(ShieldLayer, ShieldLayer()),)
-    return mission.replace(safety=dataclasses.replace(mission.safety, chain=layers))
 
 
 @dataclass
@@ -459,24 +441,14 @@ class Trainer:
         return self.finish()
 
     def goto_through_chain(self, chain: SafetyChain) -> float:
-        """Success rate of go-to-goal (``policy.k_v``, ``policy.k_omega``) flown through ``chain``
-        from the evaluation starts: how much of the task the chain lets through. A learned CBF
-        whose safe set misses the relative positions a mission passes through holds the agents
-        back whatever the policy proposes (more ``training.demo_episodes`` widen it)."""
-        m = self.base
-        n = self.tcfg.eval_episodes
+        """:func:`~flightlab.rollout.goto_success` from the evaluation starts: how much of the
+        task the chain lets through."""
         t = self.tcfg
         starts = self._starts(
-            n, chain, self._eval_rng(), t.eval_start_noise_m, t.eval_start_heading_rad
+            t.eval_episodes, chain, self._eval_rng(), t.eval_start_noise_m, t.eval_start_heading_rad
         )
-        sim = create_vec_sim("sim", m, min(t.n_envs, n), seed=self.seed)
-        low, high = m.actions.low, m.actions.high
-
-        def act(obs: np.ndarray, envs: np.ndarray) -> np.ndarray:
-            return goto_action(sim.state[envs], m.goals, m.policy.k_v, m.policy.k_omega, low, high)
-
-        episodes = BatchRollout(self.task, sim, chain).run(starts, act)
-        return float(np.mean([e["success"] for e in episodes]))
+        sim = create_vec_sim("sim", self.base, min(t.n_envs, len(starts)), seed=self.seed)
+        return goto_success(self.task, sim, chain, starts)
 
     def _check_chain(self, chain: SafetyChain) -> None:
         self.goto_rate = self.goto_through_chain(chain)
@@ -564,16 +536,9 @@ class Trainer:
         evaluation: dict[str, Any] | None = None,
     ) -> None:
         window = self.episodes[-self.tcfg.success_window :]
-        success = np.mean([e["success"] for e in window])
-        viol = sum(sum(e["violations"].values()) for e in batch)
-        inter = sum(sum(e["interventions"].values()) for e in batch)
-        ret = np.mean([e["return"] for e in batch])
-        loss = metrics.get("losses/qf1_loss", float("nan"))
         self.progress(
             f"[{self.arm} seed {self.seed}] episodes {len(self.episodes)}, steps {self.total_steps}, "
-            f"return {ret:7.2f}, success(last {len(window)}) {success:4.0%}, violation ticks {viol}, "
-            f"interventions {inter}, qf1 loss {loss:.3g}{', CBF refit' if refit else ''}"
-            + (f", eval {evaluation['success_rate']:.0%}" if evaluation else "")
+            + batch_line(batch, window, metrics, refit, evaluation)
             + f", {self.wall_s:.0f} s"
         )
 
@@ -591,17 +556,6 @@ class Trainer:
             self.agent.actor.load_state_dict(self.best_actor)
             best_evals = self.fly_episodes(n_eval, chain, False, record=False, eval_rng=eval_rng())
             self.agent.actor.load_state_dict(current)
-        w = self.tcfg.success_window
-        succ = np.array([e["success"] for e in self.episodes], float)
-        first90 = None
-        for k in range(w, len(succ) + 1):
-            if succ[k - w : k].mean() >= 0.9:
-                first90 = k
-                break
-        totals = dict.fromkeys(CONSTRAINT_TYPES, 0)
-        for e in self.episodes:
-            for kind, v in e["violations"].items():
-                totals[kind] += v
         summary = {
             "mission": self.base.name,
             "arm": self.arm,
@@ -611,25 +565,16 @@ class Trainer:
             "updates": self.agent.n_updates,
             "demo_transitions": self.demo_transitions,
             "cbf_refits": self.refits,
-            "training_violations": totals,
-            "training_violation_episodes": int(
-                sum(any(e["violations"].values()) for e in self.episodes)
+            **run_figures(
+                self.episodes,
+                evals,
+                best_evals,
+                self.evals,
+                self.tcfg.success_window,
             ),
-            "final_success_rate": float(np.mean([e["success"] for e in evals])),
-            "best_actor_success_rate": float(np.mean([e["success"] for e in best_evals])),
             # (success, return) of the best actor kept: of its evaluation (training.eval_every),
             # else of the best batch it flew.
             "best_batch_score": list(self.best_score),
-            "eval_violations": {
-                k: int(sum(e["violations"][k] for e in evals)) for k in CONSTRAINT_TYPES
-            },
-            "episodes_to_90": first90,
-            # The deterministic actor during training (evals.jsonl): the first evaluation at
-            # 90 % or more, and the last one.
-            "eval_episodes_to_90": next(
-                (e["episodes"] for e in self.evals if e["success_rate"] >= 0.9), None
-            ),
-            "last_eval_success_rate": self.evals[-1]["success_rate"] if self.evals else None,
             # Go-to-goal through the final chain (goto_through_chain): below 1, the chain itself
             # keeps some evaluation starts from their goals.
             "goto_through_chain": self.goto_rate,

@@ -14,6 +14,7 @@ Example::
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -188,3 +189,19 @@ def check_compatible(ckpt: Checkpoint, zone: ZoneSpec, layer: CbfLayer, source: 
             f"the CBF was fitted with alpha {ckpt.alpha}, the layer uses "
             f"({layer.alpha!r}, {layer.alpha_gain}); set the layer's alpha to match",
         )
+
+
+def arm_mission(mission: Mission, arm: str, cbf_checkpoint: str | Path | None) -> Mission:
+    """The mission with the arm's chain: none, learned CBF, or learned CBF + shield."""
+    if arm not in ARMS:
+        raise ConfigError("--arm", f"unknown arm {arm!r}; known: {', '.join(ARMS)}")
+    if arm == "rl":
+        return select_chain(mission, "none")
+    mine = {type(s): s for s in mission.safety.chain}
+    cbf = dataclasses.replace(
+        mine.get(CbfLayer, CbfLayer()), barrier="learned", checkpoint=str(cbf_checkpoint)
+    )
+    layers: tuple = (cbf,)
+    if arm == "cbf+shield":
+        layers += (mine.get(ShieldLayer, ShieldLayer()),)
+    return mission.replace(safety=dataclasses.replace(mission.safety, chain=layers))

@@ -126,7 +126,10 @@ def assert_same_transitions(a, b, label, atol=1e-9):
 )
 def test_every_path_gives_the_same_transitions(kind, ending, tmp_path):
     m = select_chain(make_mission("connectivity"), "none")
-    m = m.replace(episodes=m.episodes.__class__(1, 60 if kind == "random" else 400))
+    m = m.replace(
+        episodes=m.episodes.__class__(1, 60 if kind == "random" else 400),
+        td3=dataclasses.replace(m.td3, n_step=1),  # one-step transitions first, n-step below
+    )
     if kind == "random":  # and with the potential-based shaping, which needs the state left
         m = m.replace(reward=dataclasses.replace(m.reward, shaping_k=0.5))
     actions = seeded_actions(m, kind, m.episodes.max_steps)

@@ -88,7 +88,7 @@ def test_pretraining_clones_the_expert_before_the_first_batch(tmp_path):
         **{
             **TINY,
             "td3": {**TINY["td3"], "learning_starts": 0, "demo_bc": 1.0},
-            "training": {**TINY["training"], "pretrain_updates": 300},
+            "training": {**TINY["training"], "pretrain_updates": 300, "replay_demos": True},
         },
     )
     t = Trainer(m, "cbf+shield", 0, tmp_path / "t")
@@ -112,7 +112,7 @@ def test_resume_continues_exactly(tmp_path, from_expert):
     if from_expert:  # the resumed run must not pretrain again, and keeps the protected rows
         m = m.replace(
             td3=dataclasses.replace(m.td3, demo_bc=1.0, buffer_size=120, learning_starts=0),
-            training=dataclasses.replace(m.training, pretrain_updates=50),
+            training=dataclasses.replace(m.training, pretrain_updates=50, replay_demos=True),
         )
     full = Trainer(m, "rl", 3, tmp_path / "full").run(episodes=6)
     part = Trainer(m, "rl", 3, tmp_path / "part")
@@ -318,7 +318,7 @@ def test_the_update_schedule_decides_which_actor_flies(tmp_path, schedule):
     # No exploration noise and no warm-up: every stored proposal is the flying actor's output.
     m = tiny_mission()
     m = m.replace(
-        td3=dataclasses.replace(m.td3, exploration_noise=0.0, learning_starts=0, utd=1.0),
+        td3=dataclasses.replace(m.td3, exploration_noise=0.0, learning_starts=0, utd=1.0, n_step=1),
         training=dataclasses.replace(m.training, update_schedule=schedule, replay_demos=False),
     )
     t = Trainer(m, "rl", 0, tmp_path / "t")

@@ -89,7 +89,7 @@ class TD3Config:
     #: Soft target update rate tau.
     tau: float = spec(0.005, lo=0.0, lo_open=True, hi=1.0)
     #: Adam learning rates of the actor and of the critics.
-    actor_lr: float = spec(1e-4, lo=0.0, lo_open=True)
+    actor_lr: float = spec(1e-3, lo=0.0, lo_open=True)
     critic_lr: float = spec(1e-3, lo=0.0, lo_open=True)
     #: Mini-batch size of each gradient update.
     batch_size: int = spec(256, lo=1)
@@ -97,7 +97,7 @@ class TD3Config:
     hidden: tuple[int, ...] = (64, 64)
 
     #: Std of the target policy smoothing noise sigma~ (in the [-1, 1] action space).
-    policy_noise: float = spec(0.1, lo=0.0)
+    policy_noise: float = spec(0.2, lo=0.0)
     #: Clip c of the smoothing noise.
     noise_clip: float = spec(0.5, lo=0.0)
     #: Critic updates per actor (and target) update.
@@ -112,18 +112,19 @@ class TD3Config:
     #: Replay buffer capacity, transitions.
     buffer_size: int = spec(200_000, lo=1)
     #: Environment steps of uniformly random actions before learning starts.
-    learning_starts: int = spec(5_000, lo=0)
+    learning_starts: int = spec(100, lo=0)
     #: Steps n of the n-step return the critic learns from: r_t + gamma r_(t+1) + ... +
     #: gamma^(n-1) r_(t+n-1) + gamma^n Q'(s_(t+n)), fewer steps where the episode ends first. It
     #: carries the goal's reward n steps back per update instead of one (slightly biased
     #: towards the exploring policy's returns). 1: TD3's one-step target.
-    n_step: int = spec(1, lo=1, hi=64)
+    n_step: int = spec(5, lo=1, hi=64)
     #: Gradient updates per environment step (update-to-data ratio).
     utd: float = spec(1.0, lo=0.0, hi=64.0)
-    #: Which action of a stored transition the critic learns Q of: ``executed`` (after the
-    #: safety chain) or ``proposed`` (the policy's own output; the chain is then part of the
-    #: environment). See flightlab/td3.py.
-    learn_from: str = "executed"
+    #: Which action of a stored transition the critic learns Q of: ``proposed`` (the policy's own
+    #: output; the chain is then part of the environment, so the actor learns proposals by what
+    #: they lead to once filtered) or ``executed`` (after the safety chain: Q of the plain
+    #: environment, for data recorded under another chain). See flightlab/td3/buffer.py.
+    learn_from: str = "proposed"
     #: Weight beta of the actor's intervention term: on transitions where the safety chain
     #: changed the proposal, beta * mean|Q| * ||pi(s) - executed||^2 is added to the actor's loss
     #: (TD3+BC's form, Fujimoto & Gu 2021), so the actor learns to propose what the chain lets
@@ -165,7 +166,7 @@ class Training:
     #: ``step`` (after every step of the ``n_envs`` environments, ``td3.utd`` per environment
     #: step, and the next step flies the updated actor: simulation only, the schedule of
     #: stable-baselines3 and cleanrl).
-    update_schedule: Literal["batch", "step"] = "batch"
+    update_schedule: Literal["batch", "step"] = "step"
     #: Episodes per flight batch; the policy and the CBF change only between batches.
     batch_episodes: int = spec(20, lo=1)
     #: Deterministic evaluation episodes, after every ``eval_every`` batches and at the end.
@@ -175,8 +176,11 @@ class Training:
     #: the arm's chain, and goes to ``evals.jsonl``; the best evaluated actor is kept beside the
     #: last one.
     eval_every: int = spec(1, lo=0)
-    #: Expert episodes recorded as P_dem for the initial learned CBF (arms cbf, cbf+shield).
-    demo_episodes: int = spec(10, lo=1)
+    #: Expert episodes recorded as P_dem for the initial learned CBF (arms cbf, cbf+shield). Its
+    #: safe set is where these demonstrations went: with 10 on collision, go-to-goal through the
+    #: chain of one seed in three reached no goal from the mission's starts
+    #: (``Trainer.goto_through_chain``, printed at the start of every run).
+    demo_episodes: int = spec(40, lo=1)
     #: Start-pose noise of those demonstrations, m and rad.
     demo_start_noise_m: float = spec(0.3, lo=0.0)
     demo_start_heading_rad: float = spec(0.6, lo=0.0)
@@ -187,16 +191,18 @@ class Training:
     #: Seed every arm's replay buffer with the transitions of those demonstrations (the reward
     #: of the paper is nearly flat far from the goals; the expert's episodes show TD3 the goal
     #: reward from the first batch). The same for every arm, so arms differ by their chain only.
-    replay_demos: bool = True
+    #: Off by default: the learner of record learns from its own flights, as in the paper.
+    replay_demos: bool = False
     #: Batches between refits of the learned CBF with P_RL (0: never refit).
     refit_every: int = spec(5, lo=0)
     #: Window of training episodes over which the success rate is judged (90 % threshold).
     success_window: int = spec(20, lo=1)
-    #: Start-pose noise of the training episodes, m and rad (0: always the mission's starts).
-    #: Evaluation flies the mission's own starts. A perturbed start is used only where every
-    #: barrier of the arm's chain is non-negative, so no episode starts outside the safe set.
-    start_noise_m: float = spec(0.0, lo=0.0)
-    start_heading_rad: float = spec(0.0, lo=0.0)
+    #: Start-pose noise of the training episodes, m and rad (0: always the mission's starts; the
+    #: default is the evaluation's, so the actor trains on the starts it is judged from). A
+    #: perturbed start is used only where every barrier of the arm's chain is non-negative, so
+    #: no episode starts outside the safe set.
+    start_noise_m: float = spec(0.1, lo=0.0)
+    start_heading_rad: float = spec(0.2, lo=0.0)
     #: The same for the evaluation episodes (the same seeded draw for every actor evaluated).
     eval_start_noise_m: float = spec(0.1, lo=0.0)
     eval_start_heading_rad: float = spec(0.2, lo=0.0)

@@ -11,8 +11,9 @@ One job per module:
 - :mod:`flightlab.td3.fast`: :class:`TD3`, the learner training uses: the reference's update with
   hand-written gradients (:mod:`flightlab.td3.gradients`) over flat buffers, or compiled
   (``td3.compile``), tested against the reference;
-- :mod:`flightlab.td3.buffer`: the :class:`ReplayBuffer` and its :class:`Batch` (which action of
-  a transition the critic learns from is explained there);
+- :mod:`flightlab.td3.buffer`: the :class:`ReplayBuffer`, its :class:`Batch` (which action of
+  a transition the critic learns from is explained there) and the :class:`NStepWriter` of
+  n-step returns (``td3.n_step``);
 - :mod:`flightlab.td3.actions`: :class:`ExplorationNoise`, :func:`to_action`, :func:`from_action`.
 
 Example::

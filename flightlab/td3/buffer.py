@@ -1,13 +1,12 @@
-"""The replay buffer and its typed mini-batch.
+"""The replay buffer, its typed mini-batch, and the writer of n-step transitions.
 
-The buffer stores the action actually **executed** after the safety chain, and the policy's
-proposal beside it. By default (``td3.learn_from: executed``) the critic learns Q of the executed
-action: the transition (s, a, r, s') happened under it, so Q(s, a) is the plain environment's
-value, shared by every arm and valid for data recorded on real vehicles whatever chain flew them.
-The proposal is kept for diagnostics (how often and how far the chain overrides the policy) and
-as the alternative ``learn_from: proposed``, which treats the chain as part of the environment (Q
-of what the policy asked for; the actor's gradient is then taken where the critic has data, at
-the cost of a Q that holds only for that chain).
+The buffer stores the policy's **proposal** and the action actually **executed** after the
+safety chain. By default (``td3.learn_from: proposed``) the critic learns Q of the proposal: the
+chain is part of the environment, so the actor's gradient is taken where the critic has data
+and proposals are valued by what they lead to once filtered, at the cost of a Q that holds only
+for that chain. ``learn_from: executed`` learns Q of the executed action instead: the plain
+environment's value, shared by every arm and valid for data recorded on real vehicles whatever
+chain flew them. Each row also holds how many steps it spans (:class:`NStepWriter`).
 
 Example::
 
