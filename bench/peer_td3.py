@@ -5,12 +5,12 @@ number of environment steps, and both final deterministic actors are evaluated t
 ``--eval-episodes`` episodes of ``FlightlabEnv`` (the chain inside) from the same seeded
 perturbed starts (``training.eval_start_*``; the starts flightlab's own evaluation uses).
 
-* flightlab: ``Trainer(mission, arm, seed)`` with the mission's settings (its replay seeded with
-  the expert's demonstrations, ``training.replay_demos``), learned-CBF refits off so that both
-  learners see one chain throughout;
+* flightlab: ``Trainer(mission, arm, seed)`` with the mission's settings, learned-CBF refits
+  off so that both learners see one chain throughout;
 * stable-baselines3: ``TD3("MlpPolicy", FlightlabEnv(...))`` with its own defaults but for the
   network size (flightlab's ``td3.hidden``) and the exploration noise (flightlab's
-  ``td3.exploration_noise``), on one environment, for the steps flightlab took.
+  ``td3.exploration_noise``), on one environment reset from the same perturbed training starts
+  (``training.start_*``), for the steps flightlab took.
 
 Arms: ``rl`` (bounds only) and ``cbf+shield`` (the learned CBF fitted on the demonstrations of
 the flightlab run of the same seed, and the shield).
@@ -40,6 +40,21 @@ from flightlab.train import Trainer
 from safety.chain import arm_mission
 
 ROOT = Path(__file__).resolve().parent.parent
+
+
+def training_starts(env: FlightlabEnv):
+    """``env`` resetting from the mission's training starts (``training.start_*``), as
+    flightlab's trainer draws them."""
+    import gymnasium
+
+    t = env.mission.training
+    noise = {"start_noise_m": t.start_noise_m, "start_heading_rad": t.start_heading_rad}
+
+    class TrainingStarts(gymnasium.Wrapper):
+        def reset(self, *, seed=None, options=None):  # noqa: ANN001, ANN202
+            return self.env.reset(seed=seed, options=noise | (options or {}))
+
+    return TrainingStarts(env)
 
 
 def evaluate(mission, act, starts) -> float:
@@ -81,7 +96,7 @@ def run_seed(mission, arm: str, episodes: int, seed: int, n_eval: int, out: Path
     from stable_baselines3.common.noise import NormalActionNoise
 
     cfg = m.td3
-    env = FlightlabEnv(chain_mission)
+    env = training_starts(FlightlabEnv(chain_mission))
     n_act = env.action_space.shape[0]
     model = SB3TD3(
         "MlpPolicy",
