@@ -380,6 +380,8 @@ def test_compiled_update_equals_the_eager_update(bc, preact):
         b = tiny_batch(10 + k, n=32, obs=5, act=4)
         b = b._replace(executed=b.action.flip(0), bc_weight=bc * (torch.arange(32) % 2).float())
         b = b if bc else b._replace(executed=None, bc_weight=None)
+        if k % 2:  # n-step transitions (td3.n_step): gamma^k in the target
+            b = b._replace(steps=(torch.arange(32) % 5 + 1).float())
         torch.manual_seed(k)
         m1 = compiled.update(b)
         torch.manual_seed(k)
