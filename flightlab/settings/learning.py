@@ -167,7 +167,8 @@ class Training:
     #: step, and the next step flies the updated actor: simulation only, the schedule of
     #: stable-baselines3 and cleanrl).
     update_schedule: Literal["batch", "step"] = "step"
-    #: Episodes per flight batch; the policy and the CBF change only between batches.
+    #: Episodes per flight batch; the CBF changes only between batches (the policy too, with
+    #: ``update_schedule: batch``).
     batch_episodes: int = spec(20, lo=1)
     #: Deterministic evaluation episodes, after every ``eval_every`` batches and at the end.
     eval_episodes: int = spec(20, lo=1)
