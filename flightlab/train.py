@@ -329,9 +329,10 @@ class Trainer:
             self.total_steps += len(s.envs)
             if learn_per_step and self._may_learn():
                 owed += self.cfg.utd * len(s.envs)
-                self.last_metrics = self._updates(int(owed)) or self.last_metrics
-                owed -= int(owed)
-                actor = self.agent.inference_actor()
+                if int(owed):  # the next step flies the updated actor
+                    self.last_metrics = self._updates(int(owed))
+                    owed -= int(owed)
+                    actor = self.agent.inference_actor()
 
         episodes = BatchRollout(self.task, sim, chain).run(starts, act, on_step if record else None)
         if record and states_log and self.window is not None:
