@@ -80,15 +80,7 @@ def run_seed(mission, arm: str, episodes: int, seed: int, n_eval: int, out: Path
     trainer.run(episodes=episodes)
     ours_s = time.perf_counter() - t0
     chain_mission = arm_mission(trainer.base, arm, trainer.cbf_path if arm != "rl" else None)
-    chain = trainer._chain()
-    t = m.training
-    starts = trainer._starts(
-        n_eval,
-        chain,
-        np.random.default_rng([seed, 1]),
-        t.eval_start_noise_m,
-        t.eval_start_heading_rad,
-    )
+    starts = trainer.eval_starts(trainer._chain(), n_eval)
     actor = trainer.agent.inference_actor()
     ours = evaluate(chain_mission, lambda o: actor(o[None])[0], starts)
 

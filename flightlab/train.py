@@ -273,13 +273,12 @@ class Trainer:
         chain: SafetyChain,
         explore: bool,
         record: bool = True,
-        eval_rng: np.random.Generator | None = None,
     ) -> list[dict]:
         """Fly ``n`` episodes in ``training.n_envs`` environments at once (the chain batched);
         returns their metrics in order (and fills the buffer when ``record``).
 
         Exploring episodes start from ``training.start_*`` noise; evaluation episodes (``explore``
-        false) from ``training.eval_start_*`` noise drawn from ``eval_rng``."""
+        false) from :meth:`eval_starts`."""
         t = self.tcfg
         m = self.base
         low, high = m.actions.low, m.actions.high
@@ -287,8 +286,7 @@ class Trainer:
         if explore:
             starts = self._starts(n, chain, self.rng, t.start_noise_m, t.start_heading_rad)
         else:
-            rng = eval_rng or np.random.default_rng(self.seed)
-            starts = self._starts(n, chain, rng, t.eval_start_noise_m, t.eval_start_heading_rad)
+            starts = self.eval_starts(chain, n)
         sim = create_vec_sim("sim", m, n_envs, seed=int(self.rng.integers(2**31)))
         actor = self.agent.inference_actor()
         learn_per_step = record and explore and t.update_schedule == "step"
@@ -444,11 +442,8 @@ class Trainer:
     def goto_through_chain(self, chain: SafetyChain) -> float:
         """:func:`~flightlab.rollout.goto_success` from the evaluation starts: how much of the
         task the chain lets through."""
-        t = self.tcfg
-        starts = self._starts(
-            t.eval_episodes, chain, self._eval_rng(), t.eval_start_noise_m, t.eval_start_heading_rad
-        )
-        sim = create_vec_sim("sim", self.base, min(t.n_envs, len(starts)), seed=self.seed)
+        starts = self.eval_starts(chain, self.tcfg.eval_episodes)
+        sim = create_vec_sim("sim", self.base, min(self.tcfg.n_envs, len(starts)), seed=self.seed)
         return goto_success(self.task, sim, chain, starts)
 
     def _check_chain(self, chain: SafetyChain) -> None:
@@ -477,9 +472,7 @@ class Trainer:
     def _evaluate(self, chain: SafetyChain, episodes: int) -> dict[str, Any]:
         """The deterministic actor on ``eval_episodes`` seeded perturbed starts (the same starts
         at every evaluation); keeps it as the best actor if it scores best so far."""
-        evals = self.fly_episodes(
-            self.tcfg.eval_episodes, chain, False, record=False, eval_rng=self._eval_rng()
-        )
+        evals = self.fly_episodes(self.tcfg.eval_episodes, chain, False, record=False)
         score = (
             float(np.mean([e["success"] for e in evals])),
             float(np.mean([e["return"] for e in evals])),
@@ -497,9 +490,12 @@ class Trainer:
             },
         }
 
-    def _eval_rng(self) -> np.random.Generator:
-        """The evaluations' starts: one seeded draw, the same for every actor evaluated."""
-        return np.random.default_rng([self.seed, 1])
+    def eval_starts(self, chain: SafetyChain, n: int) -> np.ndarray:
+        """The first ``n`` evaluation starts ``(n, N, 3)`` (``training.eval_start_*`` noise): one
+        seeded draw, the same for every actor evaluated and for go-to-goal."""
+        t = self.tcfg
+        rng = np.random.default_rng([self.seed, 1])
+        return self._starts(n, chain, rng, t.eval_start_noise_m, t.eval_start_heading_rad)
 
     def _commit_batch(self, batch: list[dict], evaluation: dict[str, Any] | None = None) -> None:
         """Append the batch's episodes to ``episodes.jsonl`` (and its evaluation to
@@ -547,15 +543,14 @@ class Trainer:
         """Evaluate deterministically and write ``summary.json``."""
         chain = self._chain()
 
-        # Both actors fly the same evaluation starts (one seeded draw each).
-        eval_rng = self._eval_rng
+        # Both actors fly the same evaluation starts.
         n_eval = self.tcfg.eval_episodes
-        evals = self.fly_episodes(n_eval, chain, False, record=False, eval_rng=eval_rng())
+        evals = self.fly_episodes(n_eval, chain, False, record=False)
         best_evals = evals
         if self.best_actor is not None:
             current = {k: v.clone() for k, v in self.agent.actor.state_dict().items()}
             self.agent.actor.load_state_dict(self.best_actor)
-            best_evals = self.fly_episodes(n_eval, chain, False, record=False, eval_rng=eval_rng())
+            best_evals = self.fly_episodes(n_eval, chain, False, record=False)
             self.agent.actor.load_state_dict(current)
         summary = {
             "mission": self.base.name,

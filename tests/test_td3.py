@@ -469,3 +469,31 @@ def test_critic_update_is_the_critic_step_of_update_and_a_soft_target_update(lea
         torch.testing.assert_close(new_t, 0.1 * online + 0.9 * old_t)
     assert all(torch.equal(a, b_) for a, b_ in zip(actor0, params(warm.actor)))
     assert warm.n_updates == 0 and plain.n_updates == 1
+
+
+def test_the_default_pre_tanh_penalty_keeps_a_pushed_down_actor_out_of_saturation():
+    """A critic that pays for lower v (reward -v) pushes the actor's v to its bound. Plain TD3
+    (penalty 0) drives the pre-tanh output deep into saturation, where tanh' ~ 0 leaves no
+    gradient to move again; the default td3.actor_preact_penalty holds it where tanh still has
+    slope."""
+
+    def v_preactivation(penalty: float) -> torch.Tensor:
+        cfg = dataclasses.replace(
+            TD3Config(), hidden=(16, 16), batch_size=64, n_step=1, actor_preact_penalty=penalty
+        )
+        agent = TD3(3, 2, cfg, seed=0)
+        rng = np.random.default_rng(0)
+        buf = ReplayBuffer(1000, 3, 2)
+        obs = rng.normal(size=(1000, 3))
+        act = rng.uniform(-1.0, 1.0, (1000, 2))
+        buf.add(obs, act, act, -act[:, 0], rng.normal(size=(1000, 3)), np.zeros(1000))
+        for _ in range(1000):
+            agent.update(buf.sample(64, rng))
+        with torch.no_grad():
+            return agent.actor.preactivation(torch.as_tensor(obs, dtype=torch.float32))[:, 0]
+
+    assert TD3Config().actor_preact_penalty > 0.0
+    held = v_preactivation(TD3Config().actor_preact_penalty)
+    plain = v_preactivation(0.0)
+    assert held.min() > -2.5  # tanh' >= 0.03 everywhere
+    assert plain.min() < -5.0  # tanh' < 2e-4: saturated

@@ -133,7 +133,7 @@ class TD3Config:
     #: Weight lambda of lambda * mean(u^2) over the actor's pre-tanh outputs u, added to its
     #: loss: keeps the tanh out of saturation, where its gradient vanishes (an actor whose v sits
     #: at its bound 0, tanh at -1, gets no gradient to move again). 0: plain TD3.
-    actor_preact_penalty: float = spec(0.0, lo=0.0)
+    actor_preact_penalty: float = spec(0.1, lo=0.0)
     #: Weight of the same behaviour-cloning term on the expert's demonstration transitions
     #: (TD3+BC on P_dem; not the paper's method): they are kept in the replay buffer for good,
     #: and the actor is pulled toward the expert's action there, so TD3 improves on the expert
