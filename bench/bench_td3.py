@@ -5,6 +5,11 @@ training: ``bench/bench_batch.py``.
 Ours runs twice: eager (the default) and with ``td3.compile`` (torch.compile; its one-off compile
 is done before timing and reported apart).
 
+The roofline beside them: the multiply-adds one update needs (:func:`update_macs`, the
+arithmetic every TD3 implementation must do) at the rate this core multiplies (batch, h) by (h, h)
+float32 matrices, measured in the same rounds: no implementation of the same float32 arithmetic
+exceeds it.
+
 Run: ``python bench/bench_td3.py`` (needs ``pip install stable-baselines3``; both on one thread).
 """
 
@@ -27,6 +32,42 @@ ROOT = Path(__file__).resolve().parent.parent
 
 ROUNDS = 9  # alternated rounds of ROUND_UPDATES updates per learner; medians reported
 ROUND_UPDATES = 150
+
+
+def update_macs(n_obs: int, n_act: int, hidden: tuple[int, ...], batch: int, delay: int) -> float:
+    """Multiply-adds of one TD3 update, averaged over ``delay`` updates (one with the actor).
+
+    Critic step: the target actor and both target critics forward; both critics forward and
+    backward (weight gradients of every layer, input gradients of all but the first). Actor step:
+    the actor forward, critic 1 forward and its input gradient down to the action, the actor's
+    backward."""
+    actor = list(zip((n_obs, *hidden), (*hidden, n_act), strict=True))
+    critic = list(zip((n_obs + n_act, *hidden), (*hidden, 1), strict=True))
+
+    def fwd(layers):
+        return batch * sum(i * o for i, o in layers)
+
+    def bwd(layers):  # weight gradients, and input gradients above the first layer
+        return fwd(layers) + fwd(layers[1:])
+
+    critic_step = fwd(actor) + 2 * fwd(critic) + 2 * (fwd(critic) + bwd(critic))
+    to_action = fwd(critic[1:]) + batch * n_act * hidden[0]
+    actor_step = fwd(actor) + fwd(critic) + to_action + bwd(actor)
+    return critic_step + actor_step / delay
+
+
+def gemm(batch: int, width: int):
+    """One round -> float32 FLOP/s of (batch, width) @ (width, width) on this thread."""
+    a, b = torch.randn(batch, width), torch.randn(width, width)
+    reps = max(1, int(4e8 / (2 * batch * width * width)))
+
+    def round_() -> float:
+        t = time.perf_counter()
+        for _ in range(reps):
+            torch.mm(a, b)
+        return reps * 2 * batch * width * width / (time.perf_counter() - t)
+
+    return round_
 
 
 def ours(n_obs, n_act, cfg):
@@ -118,14 +159,26 @@ def main() -> None:
         # Short rounds alternated between the three, medians reported: the machine's speed
         # drifts by 10-20 % over seconds, which a single long run per learner would mistake for
         # a difference between them.
-        rounds = [(base_round(), eager_round(), compiled_round()) for _ in range(ROUNDS)]
-        base, eager, comp = (float(np.median([r[k] for r in rounds])) for k in range(3))
+        gemm_round = gemm(cfg.batch_size, max(hidden))
+        rounds = [
+            (base_round(), eager_round(), compiled_round(), gemm_round()) for _ in range(ROUNDS)
+        ]
+        base, eager, comp, flops = (float(np.median([r[k] for r in rounds])) for k in range(4))
+        macs = update_macs(n_obs, n_act, hidden, cfg.batch_size, cfg.policy_delay)
+        bound = flops / (2 * macs)
         print(
             f"[td3] hidden {hidden}, batch {cfg.batch_size}, obs {n_obs}, act {n_act}: "
             f"stable-baselines3 {base:,.0f} updates/s (1.00x), flightlab {eager:,.0f} updates/s "
             f"({eager / base:.2f}x), flightlab td3.compile {comp:,.0f} updates/s "
             f"({comp / base:.2f}x; compile and warm-up {compile_s:.1f} s); "
             f"medians of {ROUNDS} alternated rounds of {ROUND_UPDATES} updates"
+        )
+        print(
+            f"[roofline] hidden {hidden}: {2 * macs / 1e6:.0f} MFLOP per update at the "
+            f"{flops / 1e9:.1f} GFLOP/s this thread multiplies ({cfg.batch_size}, {max(hidden)}) "
+            f"by ({max(hidden)}, {max(hidden)}): at most {bound:,.0f} updates/s "
+            f"({bound / base:.2f}x stable-baselines3; flightlab td3.compile at "
+            f"{comp / bound:.0%} of it)"
         )
 
 
