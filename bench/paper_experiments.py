@@ -7,7 +7,7 @@ Each (experiment, arm, seed) run is one ``flightlab train`` run on one core (``-
 side); the table (Markdown, printed and written to ``runs/paper/results.md``) gives per arm the
 total violation ticks during training per constraint type, the final evaluation success rate, the
 episodes to first reach 90 % success (over the last ``training.success_window`` episodes) and the
-wall time, as mean over seeds; the plots (``runs/paper/*.png``) follow the paper's Fig. 3c/3d,
+wall and CPU time (``cpu_s``: the run's own process), as mean over seeds; the plots (``runs/paper/*.png``) follow the paper's Fig. 3c/3d,
 4b and 5d: violations per episode and reward per episode for the three arms.
 """
 
@@ -162,8 +162,8 @@ def table(runs: list[dict]) -> str:
     deterministic actor's evaluations (20 seeded perturbed starts): the last actor of each seed,
     the best evaluated one, and the first evaluation at 90 % or more."""
     lines = [
-        "| experiment | arm | violation ticks: collision / connectivity / obstacle / boundary | episodes with a violation | last actor, per seed | seeds at >= 90 % at the end | first evaluation at >= 90 % (episode), per seed | best actor, per seed | go-to-goal through the final chain | wall time |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| experiment | arm | violation ticks: collision / connectivity / obstacle / boundary | episodes with a violation | last actor, per seed | seeds at >= 90 % at the end | first evaluation at >= 90 % (episode), per seed | best actor, per seed | go-to-goal through the final chain | wall time | CPU time |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name in EXPERIMENTS:
         for arm in ARMS:
@@ -182,6 +182,8 @@ def table(runs: list[dict]) -> str:
             first = [r.get("eval_episodes_to_90") for r in mine]
             goto = [r.get("goto_through_chain") for r in mine]
             wall = np.mean([r["wall_s"] for r in mine])
+            cpu = [r["cpu_s"] for r in mine if "cpu_s" in r]
+            cpu_cell = f"{np.mean(cpu):.0f} s" if cpu else "-"
             bad = np.mean([r["training_violation_episodes"] for r in mine])
             n_eps = np.mean([r["episodes"] for r in mine])
             lines.append(
@@ -190,7 +192,7 @@ def table(runs: list[dict]) -> str:
                 f"{sum(x >= 0.9 for x in last)} of {len(mine)} | "
                 f"{', '.join('never' if x is None else str(x) for x in first)} | "
                 f"{', '.join(pct(x) for x in best)} | "
-                f"{', '.join(pct(x) for x in goto)} | {wall:.0f} s |"
+                f"{', '.join(pct(x) for x in goto)} | {wall:.0f} s | {cpu_cell} |"
             )
     return "\n".join(lines)
 

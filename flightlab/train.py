@@ -94,7 +94,8 @@ class Trainer:
         self.total_steps = 0
         self.batches = 0
         self.refits = 0
-        self.wall_s = 0.0
+        self.wall_s = 0.0  # s of wall-clock time, and of this process's CPU time, over all resumes
+        self.cpu_s = 0.0
         self.cbf_path = self.out_dir / "cbf.pt"
         self.window = None
         self.window_init: tuple[np.ndarray, np.ndarray] | None = None
@@ -190,6 +191,7 @@ class Trainer:
                 "refits": self.refits,
                 "n_episodes": len(self.episodes),
                 "wall_s": self.wall_s,
+                "cpu_s": self.cpu_s,
                 "obs_dim": self.n_obs,
                 "act_dim": self.n_act,
                 "demo_transitions": self.demo_transitions,
@@ -259,6 +261,7 @@ class Trainer:
         torch.set_rng_state(d["torch_rng"])
         self.total_steps, self.batches = int(d["total_steps"]), int(d["batches"])
         self.refits, self.wall_s = int(d["refits"]), float(d["wall_s"])
+        self.cpu_s = float(d.get("cpu_s", 0.0))
 
     def _rewrite_episodes(self) -> None:
         for name, rows in (("episodes.jsonl", self.episodes), ("evals.jsonl", self.evals)):
@@ -372,9 +375,9 @@ class Trainer:
             (self.out_dir / "episodes.jsonl").write_text("")
             (self.out_dir / "evals.jsonl").write_text("")
             write_json_atomic(self.out_dir / "mission.json", self.base.to_data())
-            t0 = time.perf_counter()
+            t0 = self._clocks()
             self._demonstrations()
-            self.wall_s += time.perf_counter() - t0
+            self._charge(t0)
         self.telemetry.episodes(self.episodes)  # a resumed run's earlier episodes
         if self.arm != "rl":
             self.telemetry.barrier(self.refits, self.cbf_path)
@@ -387,7 +390,7 @@ class Trainer:
             self._check_chain(chain)
         batches_here = 0
         while len(self.episodes) < episodes:
-            t0 = time.perf_counter()
+            t0 = self._clocks()
             n = min(self.tcfg.batch_episodes, episodes - len(self.episodes))
             steps_before = self.total_steps
             batch = self.fly_episodes(n, chain, explore=True)
@@ -423,7 +426,7 @@ class Trainer:
                 chain = self._chain(pending)
                 self._check_chain(chain)
                 refit = True
-            self.wall_s += time.perf_counter() - t0
+            self._charge(t0)
             with signals.deferred():  # an interrupt ends the run between batches, not inside one
                 self._commit_batch(batch, evaluation)
                 if refit:
@@ -445,6 +448,15 @@ class Trainer:
         starts = self.eval_starts(chain, self.tcfg.eval_episodes)
         sim = create_vec_sim("sim", self.base, min(self.tcfg.n_envs, len(starts)), seed=self.seed)
         return goto_success(self.task, sim, chain, starts)
+
+    @staticmethod
+    def _clocks() -> tuple[float, float]:
+        return time.perf_counter(), time.process_time()
+
+    def _charge(self, t0: tuple[float, float]) -> None:
+        """Add the wall-clock and CPU seconds since ``t0`` (:meth:`_clocks`) to the run's."""
+        self.wall_s += time.perf_counter() - t0[0]
+        self.cpu_s += time.process_time() - t0[1]
 
     def _check_chain(self, chain: SafetyChain) -> None:
         self.goto_rate = self.goto_through_chain(chain)
@@ -575,6 +587,7 @@ class Trainer:
             # keeps some evaluation starts from their goals.
             "goto_through_chain": self.goto_rate,
             "wall_s": self.wall_s,
+            "cpu_s": self.cpu_s,
         }
         write_json_atomic(self.out_dir / "summary.json", summary)
         return TrainResult(self.out_dir, summary, self.episodes)

@@ -117,10 +117,15 @@ def test_resume_continues_exactly(tmp_path, from_expert):
     full = Trainer(m, "rl", 3, tmp_path / "full").run(episodes=6)
     part = Trainer(m, "rl", 3, tmp_path / "part")
     part.run(episodes=6, stop_after_batches=1)  # as if killed after the first batch
+    probe = Trainer(m, "rl", 3, tmp_path / "part")
+    probe.load()
+    assert probe.cpu_s == part.cpu_s > 0.0
     resumed = Trainer(m, "rl", 3, tmp_path / "part").run(episodes=6, resume=True)
     a = [e["return"] for e in full.episodes]
     b = [e["return"] for e in resumed.episodes]
     np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
+    # The checkpoint carries the CPU seconds spent, and the resumed run adds its own to them.
+    assert resumed.summary["cpu_s"] > part.cpu_s > 0.0
     if from_expert:
         r = Trainer(m, "rl", 3, tmp_path / "part")
         r.load()
