@@ -7,8 +7,9 @@ Each (experiment, arm, seed) run is one ``flightlab train`` run on one core (``-
 side); the table (Markdown, printed and written to ``runs/paper/results.md``) gives per arm the
 total violation ticks during training per constraint type, the final evaluation success rate, the
 episodes to first reach 90 % success (over the last ``training.success_window`` episodes) and the
-wall and CPU time (``cpu_s``: the run's own process), as mean over seeds; the plots (``runs/paper/*.png``) follow the paper's Fig. 3c/3d,
-4b and 5d: violations per episode and reward per episode for the three arms.
+wall and CPU time (``cpu_s``: the run's own process), as mean over seeds; the plots
+(``runs/paper/*.png``) follow the paper's Fig. 3c/3d, 4b and 5d: violations per episode and
+reward per episode for the three arms.
 """
 
 from __future__ import annotations
