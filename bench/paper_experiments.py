@@ -2,7 +2,8 @@
 
 Run: ``python bench/paper_experiments.py [--episodes 300] [--seeds 0 1 2] [--jobs 2]
 [--experiments collision ...] [--arms cbf+shield ...]``
-(``--replot``: the table and plots again from the finished runs in ``--out``).
+(``--replot``: the table and plots again from the finished runs in ``--out``; ``--experiments
+swap4``: the four-agent mission, beyond the paper's three).
 Each (experiment, arm, seed) run is one ``flightlab train`` run on one core (``--jobs`` side by
 side); the table (Markdown, printed and written to ``runs/paper/results.md``) gives per arm the
 total violation ticks during training per constraint type, the final evaluation success rate, the
@@ -22,7 +23,9 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
-EXPERIMENTS = {"collision": "collision", "connectivity": "connectivity", "obstacles": "obstacles"}
+#: The paper's three experiments (the default), and the four-agent swap4 beyond them.
+PAPER = ("collision", "connectivity", "obstacles")
+EXPERIMENTS = (*PAPER, "swap4")
 ARMS = ("rl", "cbf", "cbf+shield")
 
 
@@ -44,7 +47,12 @@ def smooth(x: np.ndarray, k: int = 20) -> np.ndarray:
 
 
 #: The constraint each experiment is about (the left panel of its plot); None: every type.
-KEY_CONSTRAINT = {"collision": "collision", "connectivity": "connectivity", "obstacles": None}
+KEY_CONSTRAINT = {
+    "collision": "collision",
+    "connectivity": "connectivity",
+    "obstacles": None,
+    "swap4": "collision",
+}
 
 
 def violation_ticks(episode: dict, key: str | None) -> int:
@@ -203,7 +211,7 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=300)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--jobs", type=int, default=2)
-    ap.add_argument("--experiments", nargs="+", default=list(EXPERIMENTS))
+    ap.add_argument("--experiments", nargs="+", default=list(PAPER), choices=EXPERIMENTS)
     ap.add_argument("--arms", nargs="+", default=list(ARMS), choices=ARMS)
     ap.add_argument("--out", default=str(ROOT / "runs" / "paper"))
     ap.add_argument(
