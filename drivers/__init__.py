@@ -37,10 +37,32 @@ def backend_names() -> list[str]:
     return sorted(BACKENDS)
 
 
-def create_plant(name: str, mission: Mission, clock: Clock | None = None, **options: Any) -> Plant:
-    """Create the plant backend ``name`` for ``mission`` (no I/O happens until ``connect()``)."""
+def create_plant(
+    name: str,
+    mission: Mission,
+    clock: Clock | None = None,
+    mocap: str | None = None,
+    **options: Any,
+) -> Plant:
+    """Create the plant backend ``name`` for ``mission`` (no I/O happens until ``connect()``).
+
+    ``mocap`` (``"zenoh"`` or ``"zenoh:ENDPOINT"``, as ``--mocap``) takes the poses from motion
+    capture over zenoh (:mod:`drivers.mocap`): the Crazyflie backend's state source, or, for the
+    sim, a rehearsal whose truth goes out over zenoh and comes back (:mod:`drivers.mocap_sim`).
+    """
     if name not in BACKENDS:
         raise ConfigError("--backend", f"unknown backend {name!r}; known: {', '.join(BACKENDS)}")
+    if mocap is not None:
+        from drivers.zenoh_session import parse_mocap_flag
+
+        endpoint = parse_mocap_flag(mocap)
+        if name == "sim":
+            from drivers.mocap_sim import MocapSimPlant
+
+            return MocapSimPlant.from_mission(mission, clock=clock, endpoint=endpoint)
+        from drivers.mocap import MocapSource
+
+        options["state_source"] = MocapSource.from_mission(mission, clock, endpoint)
     module_name, _, attr = BACKENDS[name].partition(":")
     factory = getattr(importlib.import_module(module_name), attr)
     return factory.from_mission(mission, clock=clock, **options)

@@ -68,7 +68,7 @@ from flightlab import dynamics
 from flightlab.clock import Clock, MonotonicClock
 from flightlab.errors import ConfigError, PlantError
 from flightlab.mission import Mission
-from flightlab.plant import Health, Observation, Plant
+from flightlab.plant import Health, HealthReport, Observation, Plant
 from flightlab.settings.plant import CrazyflieConfig
 
 # cflib reports link errors through logging; the plant turns them into health and errors, so keep
@@ -123,15 +123,21 @@ def describe_supervisor(info: int) -> str:
 
 
 class StateSource(Protocol):
-    """Where the agents' poses come from: the on-board estimate here, motion capture later.
+    """Where the agents' poses come from: the on-board estimate (:class:`OnboardEstimate`) or
+    motion capture (:class:`drivers.mocap.MocapSource`).
 
-    ``latest()`` returns poses ``(N, 3)`` of ``(x_m, y_m, theta_rad)`` and, per agent, the plant
-    clock time at which each was measured, s (``-inf`` before the first measurement).
+    ``start`` runs once the links are connected (before arming) and may refuse the flight with a
+    :class:`PlantError`. ``latest()`` returns poses ``(N, 3)`` of ``(x_m, y_m, theta_rad)`` and,
+    per agent, the plant clock time at which each was measured, s (``-inf`` before the first
+    measurement). ``status(now)`` says per agent whether the estimate is trusted ``(N,)`` and
+    what the watchdog should hear (:class:`~flightlab.plant.HealthReport`).
     """
 
     def start(self, plant: CrazyfliePlant) -> None: ...
 
     def latest(self) -> tuple[np.ndarray, np.ndarray]: ...
+
+    def status(self, now: float) -> tuple[np.ndarray, tuple[HealthReport, ...]]: ...
 
     def stop(self) -> None: ...
 
@@ -157,6 +163,10 @@ class OnboardEstimate:
                 state[i] = (x, y, yaw)
                 stamp[i] = link.stamp_s
         return state, stamp
+
+    def status(self, now: float) -> tuple[np.ndarray, tuple[HealthReport, ...]]:
+        """Every estimate trusted (the firmware's own checks show as its supervisor state)."""
+        return np.ones(len(self._links), bool), ()
 
     def stop(self) -> None:
         """Nothing to release: the telemetry belongs to the plant."""
@@ -419,9 +429,10 @@ class CrazyfliePlant(Plant):
                 quality[i] = min(1.0, recent / expected, lk.radio_quality) if link_ok[i] else 0.0
                 battery[i] = lk.vbat
                 locked[i] = bool(lk.info & (BIT_LOCKED | BIT_CRASHED | BIT_TUMBLED))
-        estimate_ok = np.all(np.isfinite(state), axis=1)
+        trusted, reports = self.source.status(now)
+        estimate_ok = np.all(np.isfinite(state), axis=1) & trusted
         stamp = np.minimum(stamp, now)
-        health = Health(link_ok, quality, battery, estimate_ok, locked)
+        health = Health(link_ok, quality, battery, estimate_ok, locked, reports)
         return Observation(now, state, stamp, health)
 
     def _do_command(self, action: np.ndarray) -> None:

@@ -3,7 +3,8 @@
 ``flightlab fly MISSION --backend sim`` flies a mission and writes a run directory (with a Rerun
 recording unless ``--rerun off``); ``flightlab replay RUN_DIR`` rebuilds a flight's recording from
 its records; ``flightlab check MISSION`` validates a mission and prints it fully resolved;
-``flightlab vcf --count N --port 0`` serves virtual Crazyflies for ``--backend crazyflie``.
+``flightlab vcf --count N --port 0`` serves virtual Crazyflies for ``--backend crazyflie``;
+``flightlab mocap publish --from sim MISSION`` streams mocap poses over zenoh (``docs/mocap.md``).
 
 Exit codes (see :mod:`flightlab.errors`): 0 completed, 1 internal error, 2 bad input,
 3 completed with safety violations, 4 aborted (vehicles brought to a safe state),
@@ -82,6 +83,13 @@ def _nonneg_float(text: str) -> float:
         raise argparse.ArgumentTypeError(f"must be a number, got {short_repr(text)}") from None
     if not 0.0 <= value < float("inf"):
         raise argparse.ArgumentTypeError(f"must be a finite number, 0 or more, got {value}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    value = _nonneg_float(text)
+    if value <= 0.0:
+        raise argparse.ArgumentTypeError(f"must be above 0, got {short_repr(text)}")
     return value
 
 
@@ -176,6 +184,8 @@ def _overrides(args: argparse.Namespace) -> list[Override]:
         out.append(Override("--episodes", "episodes.count", args.episodes))
     if getattr(args, "realtime", False):
         out.append(Override("--realtime", "sim.mode", "realtime"))
+    if getattr(args, "mocap", None) and getattr(args, "backend", None) == "sim":
+        out.append(Override("--mocap", "sim.mode", "realtime"))  # a rehearsal runs in real time
     return out
 
 
@@ -225,7 +235,9 @@ def cmd_fly(args: argparse.Namespace) -> int:
     clock = MonotonicClock()
     policy_name = args.policy or mission.policy.type
     policy = make_policy(mission, policy_name)
-    plant = create_plant(args.backend, mission, clock=clock, **_backend_options(args))
+    plant = create_plant(
+        args.backend, mission, clock=clock, mocap=args.mocap, **_backend_options(args)
+    )
     from safety.chain import build_chain
 
     chain = build_chain(mission)  # loads learned checkpoints: fails before anything is written
@@ -341,7 +353,97 @@ def cmd_vcf(args: argparse.Namespace) -> int:
         server.start()
     except OSError as err:
         raise ConfigError("--port", str(err)) from None
-    return vcf.serve_until_interrupted(server)
+    if not args.truth:
+        return vcf.serve_until_interrupted(server)
+    from drivers.mocap_publish import TruthPublisher
+    from drivers.zenoh_session import parse_mocap_flag
+
+    try:
+        endpoint = parse_mocap_flag(args.truth) or "tcp/127.0.0.1:7448"
+        truth = TruthPublisher(server, [v.name for v in vehicles], [endpoint]).start()
+    except BaseException:
+        server.stop()
+        raise
+    try:
+        print(f"ground truth on {endpoint} (vcf/<name>/truth)", flush=True)
+        return vcf.serve_until_interrupted(server)
+    finally:
+        truth.stop()
+
+
+def cmd_mocap_publish(args: argparse.Namespace) -> int:
+    """Stream mocap poses over zenoh until interrupted (or the source ends)."""
+    import threading
+
+    from drivers import mocap_publish as mp
+    from drivers.zenoh_session import parse_mocap_flag
+    from flightlab.records import load_records
+
+    if args.from_run:
+        if args.source or args.mission:
+            raise ConfigError("--from-run", "give either --from-run RUN_DIR or --from SOURCE MISSION")
+        run = Path(args.from_run)
+        try:
+            data = json.loads((run / "mission.json").read_text())
+        except (OSError, ValueError) as err:
+            raise ConfigError("--from-run", f"{run} has no readable mission.json ({err})") from None
+        from flightlab.mission import mission_from_data
+
+        mission = mission_from_data(data)
+        rec = load_records(run)
+        truth: object = mp.RunTruth(rec.state, rec.t_s)
+    else:
+        if not args.source or not args.mission:
+            raise ConfigError("--from", "give --from sim MISSION, --from vcf MISSION or --from-run RUN_DIR")
+        mission = _load_mission(args.mission)
+        truth = None
+    bodies = list(mission.mocap.body_names(tuple(a.name for a in mission.agents)))
+    swap = None
+    if args.swap:
+        names = [n.strip() for n in args.swap.split(",")]
+        if len(names) != 2 or not all(n in bodies for n in names) or names[0] == names[1]:
+            raise ConfigError("--swap", f"name two different bodies of {', '.join(bodies)}: A,B")
+        swap = (bodies.index(names[0]), bodies.index(names[1]))
+    jump_body = 0
+    if args.jump_body:
+        if args.jump_body not in bodies:
+            raise ConfigError("--jump-body", f"{args.jump_body!r} is none of {', '.join(bodies)}")
+        jump_body = bodies.index(args.jump_body)
+    faults = mp.PublishFaults(
+        slow_at_s=args.slow_at,
+        slow_rate_hz=args.slow_rate,
+        jump_at_s=args.jump_at,
+        jump_m=args.jump_m,
+        jump_body=jump_body,
+        swap=swap,
+        bad_at_s=args.bad_payload_at,
+        bad_kind=args.bad_kind,
+    )
+    listen = parse_mocap_flag(args.listen) if args.listen else None
+    listen = listen or (mission.mocap.connect[0] if mission.mocap.connect else "tcp/127.0.0.1:7447")
+    rate = args.rate or mission.mocap.rate_hz
+    pub = mp.PosePublisher(mission.mocap, bodies, listen=[listen])
+    pub.open()
+    stop = threading.Event()
+    try:
+        if truth is None:
+            if args.source == "vcf":
+                where = parse_mocap_flag(args.truth) if args.truth else None
+                truth = mp.VcfTruth(bodies, [where or "tcp/127.0.0.1:7448"])
+            else:
+                truth = mp.SimTruth(mission)
+        keys = ", ".join(mission.mocap.key_of(b) for b in bodies)
+        print(f"publishing {keys} at {rate:g} Hz on {listen}", flush=True)
+        try:
+            frames = mp.stream(pub, truth, rate, stop, faults, args.duration)  # type: ignore[arg-type]
+        except KeyboardInterrupt:
+            frames = pub.frame
+        print(f"published {frames} frame(s)", flush=True)
+    finally:
+        if truth is not None:
+            truth.close()  # type: ignore[attr-defined]
+        pub.close()
+    return errors.EXIT_OK
 
 
 def cmd_demos(args: argparse.Namespace) -> int:
@@ -560,6 +662,12 @@ def build_parser() -> argparse.ArgumentParser:
         "mission's agents[i].uri), e.g. radio://0/80/2M/E7E7E7E701,udp://127.0.0.1:19850",
     )
 
+    fly.add_argument(
+        "--mocap",
+        metavar="zenoh[:ENDPOINT]",
+        help="positions from motion capture over zenoh (crazyflie: forwarded to the vehicles; "
+        "sim: the sim's truth published and read back), e.g. zenoh:tcp/127.0.0.1:7447",
+    )
     fly.set_defaults(func=cmd_fly)
 
     replay = sub.add_parser(
@@ -602,7 +710,42 @@ def build_parser() -> argparse.ArgumentParser:
         "--battery-drain", type=_nonneg_float, default=0.001, help="drain in flight, V/s (0.001)"
     )
     vcf_p.add_argument("--seed", type=_seed, default=0, help="seed of the loss draws (0)")
+    vcf_p.add_argument(
+        "--truth",
+        metavar="zenoh[:ENDPOINT]",
+        help="publish the vehicles' true poses on vcf/<name>/truth (for 'mocap publish --from "
+        "vcf'), listening on ENDPOINT (tcp/127.0.0.1:7448)",
+    )
     vcf_p.set_defaults(func=cmd_vcf)
+
+    mocap = sub.add_parser("mocap", help="motion capture over zenoh", epilog=EPILOG)
+    mocap_sub = mocap.add_subparsers(dest="mocap_command", required=True, metavar="COMMAND")
+    pub = mocap_sub.add_parser(
+        "publish", help="stream mocap poses over zenoh (docs/mocap.md)", epilog=EPILOG
+    )
+    pub.add_argument("mission", nargs="?", help="mission YAML file (its bodies and key)")
+    pub.add_argument(
+        "--from",
+        dest="source",
+        choices=["sim", "vcf"],
+        help="sim: a simulated flight of the mission; vcf: the virtual Crazyflies' truth",
+    )
+    pub.add_argument("--from-run", metavar="RUN_DIR", help="replay a recorded flight's states")
+    pub.add_argument("--rate", type=_positive_float, help="poses per second (mocap.rate_hz)")
+    pub.add_argument("--listen", metavar="zenoh:ENDPOINT", help="listen here (tcp/127.0.0.1:7447)")
+    pub.add_argument("--truth", metavar="zenoh:ENDPOINT", help="--from vcf: where the truth is")
+    pub.add_argument("--duration", type=_positive_float, help="stop after S seconds")
+    pub.add_argument("--slow-at", type=_nonneg_float, help="fault: slow down S s after take-off")
+    pub.add_argument("--slow-rate", type=_positive_float, default=30.0, help="slowed rate (30)")
+    pub.add_argument("--jump-at", type=_nonneg_float, help="fault: jump S s after take-off")
+    pub.add_argument("--jump-m", type=float, default=1.0, help="the jump along x, m (1)")
+    pub.add_argument("--jump-body", help="the body that jumps (the first)")
+    pub.add_argument("--swap", metavar="A,B", help="fault: publish bodies A and B swapped")
+    pub.add_argument(
+        "--bad-payload-at", type=_nonneg_float, help="fault: a wrong payload S s after take-off"
+    )
+    pub.add_argument("--bad-kind", choices=["version", "length"], default="version")
+    pub.set_defaults(func=cmd_mocap_publish)
 
     demos = sub.add_parser(
         "demos",

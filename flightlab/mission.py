@@ -48,6 +48,7 @@ from flightlab.errors import ConfigError
 from flightlab.mission_file import read_mission_file
 from flightlab.settings.flight import Policy, Telemetry
 from flightlab.settings.learning import LearnedCbf, TD3Config, Training
+from flightlab.settings.mocap import Mocap
 from flightlab.settings.plant import CrazyflieConfig, Sim
 from flightlab.settings.safety import CbfLayer, Safety, WatchdogLimits, parse_safety
 
@@ -279,6 +280,7 @@ class Mission:
     safety: Safety = Safety()
     sim: Sim = Sim()
     crazyflie: CrazyflieConfig = CrazyflieConfig()
+    mocap: Mocap = Mocap()
     telemetry: Telemetry = Telemetry()
     learned_cbf: LearnedCbf = LearnedCbf()
     td3: TD3Config = TD3Config()
@@ -313,6 +315,12 @@ class Mission:
                 f"{self.crazyflie.log_period_ms} ms is at least watchdog.stale_hold_s "
                 f"({self.watchdog.stale_hold_s} s): states would go stale between log packets; "
                 "shorten the period or raise the limit",
+            )
+        if self.mocap.bodies and len(self.mocap.bodies) != len(self.agents):
+            raise ConfigError(
+                "mocap.bodies",
+                f"{len(self.mocap.bodies)} rigid bod(ies) for {len(self.agents)} agent(s); name "
+                "one per agent, in agent order, or leave it empty to use the agents' names",
             )
         for k, layer in enumerate(self.safety.chain):
             if isinstance(layer, CbfLayer) and layer.barrier == "learned" and not layer.checkpoint:

@@ -50,12 +50,26 @@ class Phase(enum.Enum):
 
 
 @dataclass(frozen=True)
+class HealthReport:
+    """Something a backend found wrong that the watchdog should act on (a state source's own
+    checks, for example a motion-capture stream's rate): ``kind`` names it (the watchdog's trip
+    kind), ``response`` is ``"warn"``, ``"hold"``, ``"land"`` or ``"stop"``, ``agent`` the agent
+    (None: all) and ``message`` says what and by how much."""
+
+    kind: str
+    response: str
+    agent: int | None
+    message: str
+
+
+@dataclass(frozen=True)
 class Health:
     """Health of every agent, arrays of shape ``(N,)``.
 
     ``link_ok``: the link to the vehicle is up. ``link_quality``: 0..1. ``battery_v``: battery
     voltage, V (NaN where unknown). ``estimate_ok``: the state estimate is trustworthy.
     ``locked``: the vehicle refuses to fly (crashed, emergency-stopped or locked by a watchdog).
+    ``reports``: the backend's own findings for the watchdog (:class:`HealthReport`).
     """
 
     link_ok: np.ndarray
@@ -63,6 +77,7 @@ class Health:
     battery_v: np.ndarray
     estimate_ok: np.ndarray
     locked: np.ndarray
+    reports: tuple[HealthReport, ...] = ()
 
     @staticmethod
     def nominal(n: int, battery_v: float = float("nan")) -> Health:

@@ -15,6 +15,8 @@ trip                    when                                        response
 ``battery_critical``    battery under battery_critical_v             ``STOP``
 ``vehicle_locked``      a vehicle reports it is locked or crashed    ``STOP``
 ``estimate_bad``        a vehicle reports an untrusted estimate      ``HOLD``
+(a backend's report)    the plant's ``Health.reports`` (for example  as reported
+                        ``mocap_rate``, ``mocap_jump``)
 ======================  ==========================================  ===========
 
 ``WARN`` flies on; ``HOLD`` commands every agent to stop (v = omega = 0) for this tick and flies
@@ -100,6 +102,8 @@ class Watchdog:
         else:
             self._overruns = 0
         h = obs.health
+        for r in h.reports:
+            trips.append(Trip(r.kind, Response[r.response.upper()], r.agent, r.message))
         x, y = obs.state[:, 0], obs.state[:, 1]
         f = self._fence
         battery = np.asarray(h.battery_v, float)

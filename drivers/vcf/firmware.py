@@ -38,6 +38,9 @@ SUPERVISOR_PERIOD_S = 0.01
 HEIGHT_TAU_S = 0.15
 #: Time constant of the estimator's convergence after a reset (the variance decays), s.
 ESTIMATOR_TAU_S = 0.02
+#: Share of the innovation (external position minus estimate) an external pose or position
+#: corrects in the estimator, per packet (a constant-gain stand-in for the Kalman update).
+EXT_POSE_GAIN = 0.5
 #: Gravity, m/s^2 (a vehicle whose motors stop in the air falls).
 GRAVITY = 9.81
 #: The banner of the link service's source channel (cflib asks for the protocol version on it).
@@ -87,6 +90,9 @@ class VcfFaults:
     mute: bool = False
     #: No positioning system: the estimator's position variance grows without bound.
     no_positioning: bool = False
+    #: The on-board position estimate drifts along +x at this speed, m/s, except as external
+    #: poses correct it (a vehicle with no positioning deck of its own).
+    estimate_drift_m_s: float = 0.0
     #: Battery voltage at power-on, V, and its drain while the motors run, V/s.
     battery_start_v: float = 4.15
     battery_drain_v_per_s: float = 0.001
@@ -192,6 +198,10 @@ class Firmware:
         self._dead = False
         self._next_supervisor_s = now
         self._ext_pose = [math.nan] * 7
+        #: The estimate's error (estimate minus truth), x and y, m; external poses correct it.
+        self._est_err = [0.0, 0.0]
+        #: External poses (or positions) received and fused by the estimator.
+        self.ext_poses_used = 0
         self._estimator_reset_s = now
         self._console: list[str] = []
         for p in self._params:
@@ -202,8 +212,8 @@ class Firmware:
         """What the firmware logs: ``(group, name, log type code, getter of the value now)``."""
         s = self
         table: list[tuple[str, str, int, Callable[[], float]]] = [
-            ("stateEstimate", "x", 7, lambda: s._pose[0]),
-            ("stateEstimate", "y", 7, lambda: s._pose[1]),
+            ("stateEstimate", "x", 7, lambda: s._pose[0] + s._est_err[0]),
+            ("stateEstimate", "y", 7, lambda: s._pose[1] + s._est_err[1]),
             ("stateEstimate", "z", 7, lambda: s._z),
             ("stateEstimate", "yaw", 7, lambda: math.degrees(s._pose[2])),
             ("stateEstimate", "roll", 7, lambda: 0.0),
@@ -275,6 +285,16 @@ class Firmware:
     def pose(self) -> tuple[float, float, float, float]:
         """The true pose at the last update ``(x_m, y_m, z_m, yaw_rad)``."""
         return (self._pose[0], self._pose[1], self._z, self._pose[2])
+
+    @property
+    def ext_pose(self) -> tuple[float, ...]:
+        """The last external pose ``(x, y, z, qx, qy, qz, qw)`` (NaN before the first)."""
+        return tuple(self._ext_pose)
+
+    @property
+    def estimate(self) -> tuple[float, float]:
+        """The on-board position estimate ``(x_m, y_m)`` (the truth plus the estimator's error)."""
+        return (self._pose[0] + self._est_err[0], self._pose[1] + self._est_err[1])
 
     @property
     def param_values(self) -> dict[str, float]:
@@ -358,6 +378,7 @@ class Firmware:
         dt = now - self._t_ref
         if dt <= 0.0:
             return
+        self._est_err[0] += self.faults.estimate_drift_m_s * dt
         m = self._motion
         kind = m[0]
         x, y, yaw = self._pose
@@ -572,12 +593,25 @@ class Firmware:
             self._estimator_reset_s = now
 
     def external_position(self, xyz: tuple[float, float, float]) -> None:
-        """An external position (kept for ``locSrv.x/y/z``)."""
+        """An external position (kept for ``locSrv.x/y/z``), fused into the estimate."""
         self._ext_pose[:3] = list(xyz)
+        self._fuse(xyz[0], xyz[1])
 
     def external_pose(self, pose: tuple[float, ...]) -> None:
-        """An external pose ``(x, y, z, qx, qy, qz, qw)`` (kept for ``locSrv.*``)."""
+        """An external pose ``(x, y, z, qx, qy, qz, qw)`` (kept for ``locSrv.*``), its position
+        fused into the estimate."""
         self._ext_pose = list(pose)
+        self._fuse(pose[0], pose[1])
+
+    def _fuse(self, x_m: float, y_m: float) -> None:
+        """The estimator's update on an external position: the estimate moves
+        ``EXT_POSE_GAIN`` of the way to it (the motion follows the truth, not the estimate)."""
+        if not (math.isfinite(x_m) and math.isfinite(y_m)):
+            return
+        ex, ey = self.estimate
+        self._est_err[0] += EXT_POSE_GAIN * (x_m - ex)
+        self._est_err[1] += EXT_POSE_GAIN * (y_m - ey)
+        self.ext_poses_used += 1
 
     def console(self, text: str) -> None:
         """A line for the console port (sent with the next poll)."""

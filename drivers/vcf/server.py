@@ -116,6 +116,9 @@ class VcfServer:
             v.advance(self.clock())
             return {
                 "pose": v.pose,
+                "estimate": v.estimate,
+                "ext_poses_used": v.ext_poses_used,
+                "ext_pose": v.ext_pose,
                 "state": v.state,
                 "armed": v.armed,
                 "battery_v": v.battery_v,
