@@ -257,7 +257,7 @@ class MocapSource:
             self._pose[i] = pose
             self._state[i] = (pose.position[0], pose.position[1], pose.yaw_rad)
             self._stamp[i] = rx - age
-            forward = self._forward[i]
+            forward = self._forward[i] if self.health[i].trusted else None
         if forward is not None:
             forward(pose)
             with self.lock:

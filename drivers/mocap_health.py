@@ -8,13 +8,12 @@ finding             when                                                    repo
 ``mocap_rate``      a body's rate over ``rate_window_s`` outside            ``warn`` once;
                     ``rate_warn_hz``; still low after ``low_rate_grace_s``  then
                                                                             ``low_rate_response``
-``mocap_jump``      two poses further apart than ``max_speed_m_s`` x their  ``warn`` once, and the
-                    time apart + ``jump_slack_m``                           estimate untrusted for
-                                                                            ``jump_hold_s``
-                                                                            (``estimate_bad``:
-                                                                            hold); untrusted
-                                                                            ``jump_land_s``:
-                                                                            ``land``
+``mocap_jump``      a pose further from the last trusted one than           ``warn`` once; the
+                    ``max_speed_m_s`` x their time apart + ``jump_slack_m``  estimate untrusted
+                    (untrusted until back within ``jump_slack_m`` of it)    (``estimate_bad``:
+                                                                            hold, not forwarded);
+                                                                            ``land`` after
+                                                                            ``jump_land_s``
 ``mocap_payload``   a payload of another version or length (dropped,        ``warn`` once per
                     counted)                                                body and kind
 ==================  ======================================================  ==================
@@ -59,15 +58,15 @@ class BodyHealth:
         self.dropped: dict[str, int] = {}
         self._payload_reported: set[str] = set()
         self._pending: list[HealthReport] = []
-        self._jump_s = -math.inf
-        self._bad_since_s: float | None = None
+        self._anchor: Pose | None = None
+        self._jump_s: float | None = None
         self._low_since_s: float | None = None
         self._rate_warned = False
 
     # -- as payloads arrive -------------------------------------------------------------------
     def feed(self, pose: Pose, rx_s: float) -> bool:
         """A decoded pose that arrived at ``rx_s``; True if it is to be used (tracked, good
-        enough, not older than the last one)."""
+        enough, not older than the last one). A jump is noted here; see :meth:`trusted`."""
         self.received += 1
         if not pose.valid or pose.quality < self.cfg.min_quality:
             self.invalid += 1
@@ -78,25 +77,39 @@ class BodyHealth:
         self.arrivals.append(rx_s)
         if math.isnan(self.first_rx_s):
             self.first_rx_s = rx_s
-        if last is not None:
-            dt = pose.t_s - last.t_s
-            dist = math.dist(pose.position[:2], last.position[:2])
-            allowed = self.cfg.max_speed_m_s * dt + self.cfg.jump_slack_m
+        anchor = self._anchor
+        if anchor is not None and self._jump_s is None:
+            dt = pose.t_s - anchor.t_s
+            dist = math.dist(pose.position[:2], anchor.position[:2])
+            allowed = self.cfg.max_speed_m_s * max(dt, 0.0) + self.cfg.jump_slack_m
             if dist > allowed:
-                if rx_s - self._jump_s >= self.cfg.jump_hold_s:
-                    self._pending.append(
-                        HealthReport(
-                            "mocap_jump",
-                            "warn",
-                            self.agent,
-                            f"body {self.body} jumped {dist:.2f} m in {dt * 1e3:.0f} ms (a "
-                            f"vehicle moves at most {allowed:.2f} m); its estimate is untrusted",
-                        )
-                    )
                 self._jump_s = rx_s
+                self._pending.append(
+                    HealthReport(
+                        "mocap_jump",
+                        "warn",
+                        self.agent,
+                        f"body {self.body} jumped {dist:.2f} m in {dt * 1e3:.0f} ms (a vehicle "
+                        f"moves at most {allowed:.2f} m); untrusted until it is back within "
+                        f"{self.cfg.jump_slack_m:g} m of ({anchor.position[0]:.2f}, "
+                        f"{anchor.position[1]:.2f})",
+                    )
+                )
+        elif anchor is not None:
+            # Untrusted since a jump: trusted again once back where the body last was trusted
+            # (the vehicles hold still meanwhile).
+            if math.dist(pose.position[:2], anchor.position[:2]) <= self.cfg.jump_slack_m:
+                self._jump_s = None
+        if self._jump_s is None:
+            self._anchor = pose
         self.last = pose
         self.used += 1
         return True
+
+    @property
+    def trusted(self) -> bool:
+        """False from a jump until the body is back where it was last trusted."""
+        return self._jump_s is None
 
     def bad_payload(self, kind: str, message: str) -> None:
         """A payload that is not a pose (dropped): counted, reported once per kind."""
@@ -116,8 +129,8 @@ class BodyHealth:
     def rebase(self) -> None:
         """Forget the last pose for the jump check (the vehicle was moved on purpose)."""
         self.last = None
-        self._jump_s = -math.inf
-        self._bad_since_s = None
+        self._anchor = None
+        self._jump_s = None
 
     # -- once a tick --------------------------------------------------------------------------
     def rate(self, now: float) -> tuple[float, float]:
@@ -133,19 +146,15 @@ class BodyHealth:
         """Whether the body's estimate is trusted now, and what to report this tick."""
         cfg = self.cfg
         reports, self._pending = self._pending, []
-        ok = now - self._jump_s >= cfg.jump_hold_s
-        if ok:
-            self._bad_since_s = None
-        elif self._bad_since_s is None:
-            self._bad_since_s = self._jump_s
-        if self._bad_since_s is not None and now - self._bad_since_s >= cfg.jump_land_s:
+        ok = self._jump_s is None
+        if not ok and now - self._jump_s >= cfg.jump_land_s:
             reports.append(
                 HealthReport(
                     "mocap_jump",
                     "land",
                     self.agent,
-                    f"body {self.body} untrusted for {now - self._bad_since_s:.1f} s after "
-                    f"jumps (mocap.jump_land_s {cfg.jump_land_s:g} s)",
+                    f"body {self.body} untrusted for {now - self._jump_s:.1f} s since a jump "
+                    f"(mocap.jump_land_s {cfg.jump_land_s:g} s)",
                 )
             )
         reports.extend(self._rate_reports(now))

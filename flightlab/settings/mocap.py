@@ -65,9 +65,8 @@ class Mocap:
     #: ``jump_slack_m``) are a jump no vehicle could make, and the estimate is untrusted.
     max_speed_m_s: float = spec(2.0, lo=0.0, lo_open=True, hi=50.0)
     jump_slack_m: float = spec(0.05, lo=0.0, hi=1.0)
-    #: After a jump the body's estimate stays untrusted (HOLD) for this long, s; a body still
-    #: jumping or untrusted after ``jump_land_s`` lands the flight.
-    jump_hold_s: float = spec(0.5, lo=0.0, hi=10.0)
+    #: After a jump the body is untrusted (HOLD; its poses are not forwarded) until a pose is
+    #: back within ``jump_slack_m`` of the last trusted one; untrusted this long (s) lands.
     jump_land_s: float = spec(2.0, lo=0.0, hi=60.0)
     #: Before take-off, each body's mocap position must be within this of its vehicle's own
     #: estimate, m; otherwise the flight is refused (a swapped or mislabelled body).
@@ -96,8 +95,6 @@ class Mocap:
         lo, hi = self.rate_warn_hz
         if not 0.0 < lo < hi:
             raise ConfigError("rate_warn_hz", f"[{lo}, {hi}] must be a range 0 < low < high")
-        if self.jump_land_s < self.jump_hold_s:
-            raise ConfigError("jump_land_s", "must be at least jump_hold_s")
         for name in ("connect", "listen"):
             for k, e in enumerate(getattr(self, name)):
                 check_endpoint(f"{name}[{k}]", e)

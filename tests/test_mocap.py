@@ -1,0 +1,276 @@
+"""Mocap over zenoh, without flying: the payload, the health monitor on an injected clock, the
+mission section, the source and publisher on real loopback sessions, and the CLI's errors."""
+
+from __future__ import annotations
+
+import math
+import socket
+import struct
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from drivers.mocap import MocapSource, agreement_problem
+from drivers.mocap_health import BodyHealth
+from drivers.mocap_payload import SIZE, PayloadError, Pose, decode, encode, quat_of_yaw, yaw_of
+from drivers.mocap_publish import PosePublisher, PublishFaults, bad_payload, stream
+from flightlab import errors
+from flightlab.cli import main
+from flightlab.errors import ConfigError, PlantError
+from flightlab.settings.mocap import Mocap
+from tests.conftest import make_mission
+
+
+def free_endpoint():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+# -- the payload --------------------------------------------------------------------------------
+def test_payload_round_trips_and_has_the_documented_layout():
+    pose = Pose(7, 1.7e9 + 0.123456, (0.5, -1.25, 0.75), quat_of_yaw(0.3), 0.875, True)
+    raw = encode(pose)
+    assert len(raw) == SIZE == 48
+    back = decode(raw)
+    assert back.frame == 7 and back.valid and back.quality == 0.875
+    assert back.t_s == pytest.approx(pose.t_s, abs=1e-6)
+    np.testing.assert_allclose(back.position, pose.position, atol=1e-6)
+    assert back.yaw_rad == pytest.approx(0.3, abs=1e-6)
+    # the table of docs/mocap.md, field by field, as another language would write it
+    v, flags, reserved, frame, t_us = struct.unpack_from("<BBHIQ", raw, 0)
+    assert (v, flags, reserved, frame, t_us) == (1, 1, 0, 7, round(pose.t_s * 1e6))
+    assert struct.unpack_from("<3f", raw, 16) == pytest.approx(pose.position)
+    assert struct.unpack_from("<4f", raw, 28) == pytest.approx(pose.quat)
+    assert struct.unpack_from("<f", raw, 44)[0] == 0.875
+    assert not decode(encode(Pose(1, 0.0, (0, 0, 0), valid=False))).valid
+
+
+@pytest.mark.parametrize("yaw", [-3.0, -1.0, 0.0, 0.5, 3.1])
+def test_yaw_of_the_quaternion_of_a_yaw(yaw):
+    assert yaw_of(quat_of_yaw(yaw)) == pytest.approx(yaw)
+
+
+def test_wrong_version_or_length_is_not_a_pose():
+    good = encode(Pose(1, 1.0, (0.0, 0.0, 0.0)))
+    with pytest.raises(PayloadError, match="version 2") as e:
+        decode(bad_payload("version", good))
+    assert e.value.kind == "version"
+    for raw in (good[:-1], good + b"\0", b""):
+        with pytest.raises(PayloadError, match="bytes") as e:
+            decode(raw)
+        assert e.value.kind == "length"
+
+
+# -- the health monitor, on an injected clock ---------------------------------------------------
+def feed_stream(mon, t0, t1, rate_hz, x=lambda t: 0.0):
+    t = t0
+    while t < t1 - 1e-9:
+        mon.feed(Pose(0, 1000.0 + t, (x(t), 0.0, 0.5)), rx_s=t)
+        t += 1.0 / rate_hz
+
+
+def ticks(mon, t0, t1, rate_hz, tick_s=0.1):
+    """Feed ``rate_hz`` poses tick by tick, the status after each: ``[(now, report), ...]``."""
+    found = []
+    for k in range(round((t1 - t0) / tick_s)):
+        a = t0 + k * tick_s
+        n0, n1 = math.ceil(a * rate_hz - 1e-9), math.ceil((a + tick_s) * rate_hz - 1e-9)
+        for j in range(n0, n1):
+            mon.feed(Pose(0, 1000.0 + j / rate_hz, (0.0, 0.0, 0.5)), rx_s=j / rate_hz)
+        found += [(a + tick_s, r) for r in mon.status(a + tick_s)[1]]
+    return found
+
+
+def test_rate_in_band_says_nothing_and_a_drop_to_30_hz_warns_once_then_lands():
+    cfg = Mocap(low_rate_grace_s=1.0, low_rate_response="land")
+    mon = BodyHealth("cf1", 0, cfg)
+    feed_stream(mon, 0.0, 2.0, 100.0)
+    hz, jitter = mon.rate(2.0)
+    assert hz == pytest.approx(100.0, abs=1.0) and jitter < 1e-6
+    assert mon.status(2.0) == (True, [])
+    found = ticks(mon, 2.0, 5.0, 30.0)
+    warns = [(t, r) for t, r in found if r.response == "warn"]
+    lands = [(t, r) for t, r in found if r.response == "land"]
+    assert len(warns) == 1 and "outside 80-120 Hz" in warns[0][1].message
+    assert lands and all(r.kind == "mocap_rate" and r.agent == 0 for _, r in lands)
+    assert "at 30 Hz" in lands[-1][1].message
+    # warned as soon as the 1 s window dips under 80 Hz; land low_rate_grace_s later
+    assert warns[0][0] < 2.5 and lands[0][0] - warns[0][0] == pytest.approx(1.0, abs=0.11)
+
+
+def test_a_high_rate_warns_and_warn_response_never_escalates():
+    mon = BodyHealth("cf1", 0, Mocap(low_rate_response="warn", low_rate_grace_s=0.0))
+    found = ticks(mon, 0.0, 2.0, 200.0)
+    assert [r.response for _, r in found] == ["warn"] and "200 Hz" in found[0][1].message
+    found = ticks(mon, 2.0, 5.0, 20.0)
+    assert [r.response for _, r in found] == ["warn"] and "20 Hz" in found[0][1].message
+
+
+def test_a_1_m_jump_is_untrusted_until_back_and_lands_after_jump_land_s():
+    cfg = Mocap(max_speed_m_s=2.0, jump_slack_m=0.05, jump_land_s=2.0)
+    mon = BodyHealth("cf2", 1, cfg)
+    feed_stream(mon, 0.0, 1.0, 100.0, x=lambda t: 0.3 * t)  # 0.3 m/s: no jump
+    assert mon.status(1.0) == (True, [])
+    feed_stream(mon, 1.0, 1.5, 100.0, x=lambda t: 0.3 + 1.0)  # 1 m away, and it stays there
+    ok, reports = mon.status(1.5)
+    assert not ok and not mon.trusted
+    assert [r.kind for r in reports] == ["mocap_jump"] and "jumped 1.0" in reports[0].message
+    feed_stream(mon, 1.5, 3.01, 100.0, x=lambda t: 0.3 + 1.0)
+    assert mon.status(2.9) == (False, [])
+    ok, reports = mon.status(3.01)
+    assert not ok and [(r.kind, r.response) for r in reports] == [("mocap_jump", "land")]
+    feed_stream(mon, 3.01, 3.2, 100.0, x=lambda t: 0.31)  # back where it was trusted
+    assert mon.status(3.2) == (True, [])
+
+
+def test_invalid_and_low_quality_poses_are_not_used():
+    mon = BodyHealth("cf1", 0, Mocap(min_quality=0.5))
+    assert not mon.feed(Pose(0, 1.0, (0, 0, 0), valid=False), 0.0)
+    assert not mon.feed(Pose(0, 1.0, (0, 0, 0), quality=0.4), 0.0)
+    assert mon.feed(Pose(0, 1.0, (0, 0, 0), quality=0.6), 0.0)
+    assert not mon.feed(Pose(0, 0.5, (0, 0, 0)), 0.01)  # older than the last one
+    assert (mon.received, mon.used, mon.invalid) == (4, 1, 2)
+
+
+def test_bad_payloads_are_counted_and_reported_once_per_kind():
+    mon = BodyHealth("cf1", 0, Mocap())
+    for _ in range(3):
+        mon.bad_payload("version", "payload version 2, this reader knows version 1")
+    mon.bad_payload("length", "payload of 47 bytes, version 1 has 48")
+    _, reports = mon.status(0.0)
+    assert [r.kind for r in reports] == ["mocap_payload"] * 2
+    assert mon.dropped == {"version": 3, "length": 1}
+    mon.bad_payload("version", "again")
+    assert mon.status(0.1) == (True, [])
+
+
+def test_agreement_names_both_bodies_of_a_swap():
+    own = np.array([[0.0, 0.4], [0.0, -0.4]])
+    assert agreement_problem(["cf1", "cf2"], own + 0.01, own, 0.15) == ""
+    msg = agreement_problem(["cf1", "cf2"], own[::-1], own, 0.15)
+    assert "bodies cf1 and cf2 look swapped" in msg
+    msg = agreement_problem(["cf1", "cf2"], own + [[2.0, 0.0], [0.0, 0.0]], own, 0.15)
+    assert "cf1 is 2.00 m from its vehicle's own estimate" in msg
+
+
+# -- the mission section ------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "section, match",
+    [
+        ({"key": "mocap/pose"}, r"mocap.key: .* must contain '\{body\}'"),
+        ({"key": "mocap/*/{body}"}, "no wildcards"),
+        ({"bodies": ["a"]}, r"mocap.bodies: 1 rigid bod\(ies\) for 2 agent"),
+        ({"bodies": ["a", "a"]}, "share a rigid body"),
+        ({"bodies": ["a/b", "c"]}, r"mocap.bodies\[0\]"),
+        ({"connect": ["tcp/localhost"]}, r"mocap.connect\[0\]: .* not a zenoh endpoint"),
+        ({"rate_warn_hz": [120, 80]}, "mocap.rate_warn_hz"),
+        ({"low_rate_response": "panic"}, "mocap.low_rate_response"),
+        ({"rate": 100}, "mocap.rate: unknown key"),
+    ],
+)
+def test_bad_mocap_sections_name_the_field(section, match):
+    with pytest.raises(ConfigError, match=match):
+        make_mission(mocap=section)
+
+
+def test_bodies_default_to_the_agents_names():
+    m = make_mission(mocap={"key": "vicon/{body}"})
+    assert m.mocap.body_names(tuple(a.name for a in m.agents)) == ("cf1", "cf2")
+    assert m.mocap.key_of("cf1") == "vicon/cf1"
+
+
+# -- source and publisher on real loopback sessions ---------------------------------------------
+@pytest.fixture
+def link():
+    """A publisher listening on a free loopback port and a source connected to it."""
+    ep = free_endpoint()
+    cfg = Mocap()
+    pub = PosePublisher(cfg, ["cf1", "cf2"], listen=[ep])
+    pub.open()
+    src = MocapSource(cfg, ["cf1", "cf2"], connect=[ep])
+    src.open()
+    deadline = time.monotonic() + 5.0
+    while not pub.matched() and time.monotonic() < deadline:
+        time.sleep(0.01)
+    yield pub, src
+    src.stop()
+    pub.close()
+
+
+def test_poses_arrive_with_their_own_age_and_bad_payloads_are_dropped_counted_reported_once(link):
+    pub, src = link
+    t = time.time() - 0.05  # measured 50 ms ago
+    pub.publish(np.array([[0.1, 0.2, 0.5, 0.3], [1.0, -1.0, 0.5, -0.2]]), t)
+    good = encode(Pose(1, t, (0.0, 0.0, 0.0)))
+    for _ in range(5):
+        pub.put(0, bad_payload("version", good))
+    for _ in range(3):
+        pub.put(1, bad_payload("length", good))
+    src.wait_for_poses()
+    deadline = time.monotonic() + 2.0
+    while sum(h.dropped.get("version", 0) + h.dropped.get("length", 0) for h in src.health) < 8:
+        assert time.monotonic() < deadline, [h.dropped for h in src.health]
+        time.sleep(0.01)
+    state, stamp = src.latest()
+    np.testing.assert_allclose(state, [[0.1, 0.2, 0.3], [1.0, -1.0, -0.2]], atol=1e-6)
+    age = src.clock.now() - stamp
+    assert np.all(age >= 0.05) and np.all(age < 0.5), age
+    assert [h.dropped for h in src.health] == [{"version": 5}, {"length": 3}]
+    ok, reports = src.status(src.clock.now())
+    assert ok.all() and [(r.kind, r.agent) for r in reports] == [
+        ("mocap_payload", 0),
+        ("mocap_payload", 1),
+    ]
+    assert src.status(src.clock.now())[1] == ()  # once
+
+
+def test_stream_publishes_at_the_rate_and_slows_down_on_the_fault(link):
+    pub, src = link
+
+    class Still:
+        finished = False
+
+        def poses(self):
+            return np.array([[0.0, 0.0, math.nan, 0.0], [1.0, 0.0, math.nan, 0.0]]), time.time()
+
+        def close(self):
+            pass
+
+    stop = threading.Event()
+    faults = PublishFaults(slow_at_s=0.6, slow_rate_hz=30.0)
+    frames = stream(pub, Still(), 100.0, stop, faults, duration_s=1.2)
+    assert 60 + 15 <= frames <= 60 + 20 + 5, frames
+    assert src.health[0].used == pytest.approx(frames, abs=3)
+
+
+def test_a_silent_body_fails_the_wait_naming_it():
+    src = MocapSource(Mocap(first_pose_timeout_s=0.3), ["cf1", "cf9"], connect=[free_endpoint()])
+    src.open()
+    try:
+        with pytest.raises(PlantError, match="no mocap pose for body cf1, cf9 within 0.3 s"):
+            src.wait_for_poses()
+    finally:
+        src.stop()
+
+
+# -- the command line ---------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "argv, match",
+    [
+        (["fly", "missions/connectivity.yaml", "--mocap", "vicon"], "--mocap: 'vicon'"),
+        (["fly", "missions/connectivity.yaml", "--mocap", "zenoh:tcp/x"], "not a zenoh endpoint"),
+        (["mocap", "publish", "--from", "sim"], "give --from sim MISSION"),
+        (
+            ["mocap", "publish", "--from", "sim", "missions/connectivity.yaml", "--swap", "cf1"],
+            "--swap: name two different bodies",
+        ),
+    ],
+)
+def test_bad_mocap_flags_get_one_line_and_exit_2(argv, match, capsys, tmp_path):
+    argv = [*argv, "--runs-dir", str(tmp_path)] if argv[0] == "fly" else argv
+    assert main(argv) == errors.EXIT_BAD_INPUT
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and match in err, err
