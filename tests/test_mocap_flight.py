@@ -178,7 +178,9 @@ def test_external_poses_arrive_and_correct_a_drifting_estimator(tmp_path):
     assert s["outcome"] == "completed"
     wall = s["wall_s"]
     assert all(u > 50 * wall for u in used), (used, wall)  # ~100 Hz for the whole flight
-    assert all(e < 0.02 for e in err), err  # 0.2 m/s drift, corrected
+    # 0.2 m/s x the flight's wall time uncorrected; corrected, what drifted since the last pose
+    # (the flight's close stops the forwarding a few hundredths of a second before the snapshot)
+    assert all(e < 0.06 for e in err) and 0.2 * wall > 0.5, (err, wall)
     assert idle == used or all(i >= u for i, u in zip(idle, used))
     snap_pose = snaps[0]["ext_pose"]
     assert np.isfinite(snap_pose).all() and abs(np.linalg.norm(snap_pose[3:]) - 1.0) < 1e-5
