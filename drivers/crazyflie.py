@@ -35,7 +35,8 @@ ends where the exact unicycle arc ends; ``vz`` steers the height back to ``fligh
 
 **State and health.** One log block per vehicle carries ``stateEstimate.x/y/z/yaw``, ``pm.vbat``
 and ``supervisor.info``. The pose comes from a :class:`StateSource`: :class:`OnboardEstimate` (the
-vehicle's own estimate from that block) is the default; a motion-capture source can replace it.
+vehicle's own estimate from that block) is the default; :class:`drivers.mocap.MocapSource`
+(motion capture over zenoh, ``--mocap``) replaces it and forwards every pose to the vehicle.
 Log timestamps (the vehicle's ms clock) are mapped onto the plant clock with the lowest observed
 transport delay, less half the link's round-trip time (cflib's pings), so ``age_s`` includes the
 latency, conservatively. ``link_ok`` is false once cflib reports the link lost or no telemetry came

@@ -178,7 +178,9 @@ def stream(
             continue
         poses, t_meas = got
         poses = np.array(poses, float)
-        if fault_t0 is None and (np.all(np.isnan(poses[:, 2])) or np.any(poses[:, 2] > AIRBORNE_Z_M)):
+        if fault_t0 is None and (
+            np.all(np.isnan(poses[:, 2])) or np.any(poses[:, 2] > AIRBORNE_Z_M)
+        ):
             fault_t0 = now
         since = -math.inf if fault_t0 is None else now - fault_t0
         if f.jump_at_s is not None and since >= f.jump_at_s:

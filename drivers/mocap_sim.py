@@ -77,7 +77,9 @@ class MocapSimPlant(Plant):
             self.sim.connect()
             self.publisher.open()
             self.source.open()
-            self._thread = threading.Thread(target=self._publish_loop, name="mocap-sim", daemon=True)
+            self._thread = threading.Thread(
+                target=self._publish_loop, name="mocap-sim", daemon=True
+            )
             self._thread.start()
             self.source.wait_for_poses()
         except BaseException:

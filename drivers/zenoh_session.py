@@ -50,7 +50,8 @@ def session_config(
     # A peer that is not up yet is retried soon and often (zenoh's default starts at 1 s and
     # backs off to 4 s): a publisher started after the flight's session is found within 0.5 s.
     c.insert_json5(
-        "connect/retry", '{"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}'
+        "connect/retry",
+        '{"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 1.5}',
     )
     return c
 

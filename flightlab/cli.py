@@ -381,7 +381,9 @@ def cmd_mocap_publish(args: argparse.Namespace) -> int:
 
     if args.from_run:
         if args.source or args.mission:
-            raise ConfigError("--from-run", "give either --from-run RUN_DIR or --from SOURCE MISSION")
+            raise ConfigError(
+                "--from-run", "give either --from-run RUN_DIR or --from SOURCE MISSION"
+            )
         run = Path(args.from_run)
         try:
             data = json.loads((run / "mission.json").read_text())
@@ -394,7 +396,9 @@ def cmd_mocap_publish(args: argparse.Namespace) -> int:
         truth: object = mp.RunTruth(rec.state, rec.t_s)
     else:
         if not args.source or not args.mission:
-            raise ConfigError("--from", "give --from sim MISSION, --from vcf MISSION or --from-run RUN_DIR")
+            raise ConfigError(
+                "--from", "give --from sim MISSION, --from vcf MISSION or --from-run RUN_DIR"
+            )
         mission = _load_mission(args.mission)
         truth = None
     bodies = list(mission.mocap.body_names(tuple(a.name for a in mission.agents)))

@@ -265,7 +265,11 @@ def test_a_1_m_jump_holds_and_then_lands(tmp_path):
     ev = events(run_dir)
     jump = [e for e in ev if e["kind"] == "mocap_jump"]
     bad = [e for e in ev if e["kind"] == "estimate_bad"]
-    assert jump[0]["response"] == "warn" and jump[0]["agent"] == 1 and "jumped 1.0" in jump[0]["message"]
+    assert (
+        jump[0]["response"] == "warn"
+        and jump[0]["agent"] == 1
+        and "jumped 1.0" in jump[0]["message"]
+    )
     assert bad and all(e["agent"] == 1 and e["response"] == "hold" for e in bad)
     assert jump[-1]["response"] == "land"
     assert jump[-1]["t_s"] - jump[0]["t_s"] == pytest.approx(1.0, abs=0.2)
@@ -301,5 +305,5 @@ def test_wrong_payloads_are_dropped_and_reported_once(tmp_path, kind):
     ev = [e for e in events(run_dir) if e["kind"] == "mocap_payload"]
     assert sorted(e["agent"] for e in ev) == [0, 1], ev  # once per body
     assert all(e["response"] == "warn" and "dropped" in e["message"] for e in ev)
-    assert (f"payload version 2" if kind == "version" else "47 bytes") in ev[0]["message"]
+    assert ("payload version 2" if kind == "version" else "47 bytes") in ev[0]["message"]
     assert min(sent_bad) > 0
