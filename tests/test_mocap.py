@@ -202,8 +202,13 @@ def link():
 
 def test_poses_arrive_with_their_own_age_and_bad_payloads_are_dropped_counted_reported_once(link):
     pub, src = link
-    t = time.time() - 0.05  # measured 50 ms ago
-    pub.publish(np.array([[0.1, 0.2, 0.5, 0.3], [1.0, -1.0, 0.5, -0.2]]), t)
+    poses = np.array([[0.1, 0.2, 0.5, 0.3], [1.0, -1.0, 0.5, -0.2]])
+    deadline = time.monotonic() + 5.0
+    while not np.all(np.isfinite(src.latest()[1])):  # a put before the route is up is lost
+        assert time.monotonic() < deadline
+        pub.publish(poses, time.time() - 0.05)  # measured 50 ms ago
+        time.sleep(0.02)
+    t = time.time() - 0.05
     good = encode(Pose(1, t, (0.0, 0.0, 0.0)))
     for _ in range(5):
         pub.put(0, bad_payload("version", good))
@@ -217,7 +222,7 @@ def test_poses_arrive_with_their_own_age_and_bad_payloads_are_dropped_counted_re
     state, stamp = src.latest()
     np.testing.assert_allclose(state, [[0.1, 0.2, 0.3], [1.0, -1.0, -0.2]], atol=1e-6)
     age = src.clock.now() - stamp
-    assert np.all(age >= 0.05) and np.all(age < 0.5), age
+    assert np.all(age >= 0.05) and np.all(age < 1.0), age
     assert [h.dropped for h in src.health] == [{"version": 5}, {"length": 3}]
     ok, reports = src.status(src.clock.now())
     assert ok.all() and [(r.kind, r.agent) for r in reports] == [

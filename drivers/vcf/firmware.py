@@ -1,6 +1,9 @@
 """The firmware behaviour of one virtual Crazyflie, without the radio protocol: the supervisor's
 states and the setpoint watchdog, setpoint priorities, high-level trajectories, the motion, the
-battery, the estimator's convergence, the parameters and log variables, and the fault knobs.
+battery, the estimator's convergence and its fusion of external poses, the parameters and log
+variables, and the fault knobs. It is over 600 lines because these are one state machine whose
+parts read each other's state every update (the supervisor the setpoints, the motion the
+supervisor, the estimate the motion); split, each part would reach into the others.
 
 :class:`drivers.vcf.vehicle.VirtualCrazyflie` puts the CRTP services on top; see
 :mod:`drivers.vcf` for what is modelled and why.
