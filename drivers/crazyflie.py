@@ -60,7 +60,7 @@ import logging
 import math
 import threading
 from collections.abc import Callable, Sequence
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -131,7 +131,8 @@ class StateSource(Protocol):
     :class:`PlantError`. ``latest()`` returns poses ``(N, 3)`` of ``(x_m, y_m, theta_rad)`` and,
     per agent, the plant clock time at which each was measured, s (``-inf`` before the first
     measurement). ``status(now)`` says per agent whether the estimate is trusted ``(N,)`` and
-    what the watchdog should hear (:class:`~flightlab.plant.HealthReport`).
+    what the watchdog should hear (:class:`~flightlab.plant.HealthReport`). ``stats()`` gives
+    plain-data counts for the flight's records (empty where there are none).
     """
 
     def start(self, plant: CrazyfliePlant) -> None: ...
@@ -139,6 +140,8 @@ class StateSource(Protocol):
     def latest(self) -> tuple[np.ndarray, np.ndarray]: ...
 
     def status(self, now: float) -> tuple[np.ndarray, tuple[HealthReport, ...]]: ...
+
+    def stats(self) -> dict[str, Any]: ...
 
     def stop(self) -> None: ...
 
@@ -168,6 +171,10 @@ class OnboardEstimate:
     def status(self, now: float) -> tuple[np.ndarray, tuple[HealthReport, ...]]:
         """Every estimate trusted (the firmware's own checks show as its supervisor state)."""
         return np.ones(len(self._links), bool), ()
+
+    def stats(self) -> dict[str, Any]:
+        """Nothing to count beyond the plant's own telemetry."""
+        return {}
 
     def stop(self) -> None:
         """Nothing to release: the telemetry belongs to the plant."""
@@ -516,6 +523,12 @@ class CrazyfliePlant(Plant):
         if self._may_spin:
             self._stop_motors()
         self._streaming = False
+
+    def stats(self) -> dict[str, Any]:
+        """The state source's counts: ``{"mocap": {body: {...}}}`` on mocap
+        (:meth:`drivers.mocap.MocapSource.stats`), else empty."""
+        counts = self.source.stats()
+        return {"mocap": counts} if counts else {}
 
     def _do_close(self) -> None:
         self._close_links()

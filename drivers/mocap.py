@@ -233,6 +233,22 @@ class MocapSource:
                 reports.extend(found)
         return ok, tuple(reports)
 
+    def stats(self) -> dict[str, dict[str, object]]:
+        """Per body: payloads ``received`` (decoded poses), ``used``, ``invalid`` (untracked or
+        below ``min_quality``), ``forwarded`` to the vehicle and ``dropped`` by kind (``version``,
+        ``length``: payloads that were not poses). Plain data, for the flight's records."""
+        with self.lock:
+            return {
+                h.body: {
+                    "received": h.received,
+                    "used": h.used,
+                    "invalid": h.invalid,
+                    "forwarded": self.forwarded[i],
+                    "dropped": dict(sorted(h.dropped.items())),
+                }
+                for i, h in enumerate(self.health)
+            }
+
     def keep_latency(self, on: bool = True) -> None:
         """Record every pose's transport latency in :attr:`latency_s` (for the benchmark)."""
         self._keep_latency = on

@@ -96,8 +96,10 @@ class PosePublisher:
         self._session = None
         self._pubs: list = []
         self.frame = 0
-        #: Payloads put, per body.
+        #: Payloads put, per body (the wrong ones of a fault included).
         self.sent = [0] * len(self.bodies)
+        #: Payloads of the wrong version or length put (a fault), per body.
+        self.bad_sent = [0] * len(self.bodies)
 
     def open(self) -> None:
         """Open the session and declare the publishers."""
@@ -113,10 +115,11 @@ class PosePublisher:
         """Whether every body's publisher has a subscriber."""
         return bool(self._pubs) and all(p.matching_status for p in self._pubs)
 
-    def put(self, body: int, payload: bytes) -> None:
-        """Put one payload on body ``body``'s key."""
+    def put(self, body: int, payload: bytes, *, bad: bool = False) -> None:
+        """Put one payload on body ``body``'s key (``bad``: a fault's wrong payload, counted)."""
         self._pubs[body].put(payload)
         self.sent[body] += 1
+        self.bad_sent[body] += bad
 
     def publish(self, poses: np.ndarray, t_s: float, swap: tuple[int, int] | None = None) -> None:
         """One frame: pose ``poses[i] = (x, y, z, yaw)`` of every body, measured at ``t_s``."""
@@ -190,7 +193,7 @@ def stream(
             if bad_count == 0 or (f.bad_every and frames % f.bad_every == 0):
                 good = encode(Pose(pub.frame, t_meas, (0.0, 0.0, 0.0)))
                 for k in range(len(pub.bodies)):
-                    pub.put(k, bad_payload(f.bad_kind, good))
+                    pub.put(k, bad_payload(f.bad_kind, good), bad=True)
                 bad_count += 1
         pub.publish(poses, t_meas, f.swap)
         frames += 1

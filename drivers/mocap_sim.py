@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 import threading
 import time
+from typing import Any
 
 import numpy as np
 
@@ -129,6 +130,14 @@ class MocapSimPlant(Plant):
     def _do_emergency_stop(self, reason: str) -> None:
         with self._lock:
             self.sim.emergency_stop(reason)
+
+    def stats(self) -> dict[str, Any]:
+        """``{"mocap": {body: {...}}}``: what the loop's source received, used and dropped per
+        body (:meth:`drivers.mocap.MocapSource.stats`), with the frames ``published``."""
+        counts = self.source.stats()
+        for body, sent in zip(counts, self.publisher.sent):
+            counts[body]["published"] = sent
+        return {"mocap": counts}
 
     def _do_close(self) -> None:
         self._close_all()

@@ -155,8 +155,16 @@ class ControlLoop:
             outcome, reason = "interrupted", interrupt_reason(err)
             self._event("interrupted", "land", None, reason)
         finally:
+            # The backend's own counts (for example the mocap poses received and dropped per
+            # body) go into the records and the summary.
+            plant_stats = self.plant.stats()
+            self.recorder.set_meta("plant", plant_stats)
             summary = self.acc.summary(
-                outcome=outcome, reason=reason, wall_s=time.monotonic() - wall0, **summary_extra
+                outcome=outcome,
+                reason=reason,
+                wall_s=time.monotonic() - wall0,
+                plant=plant_stats,
+                **summary_extra,
             )
             self.recorder.close()
         return FlightResult(outcome, reason, summary)

@@ -31,6 +31,7 @@ import contextlib
 import enum
 from collections.abc import Iterator
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -207,6 +208,12 @@ class Plant(abc.ABC):
                 self._do_close()
         finally:
             self._phase = Phase.CLOSED
+
+    def stats(self) -> dict[str, Any]:
+        """Plain-data counts the backend kept over the flight, by topic (for example ``mocap``:
+        poses received, used and dropped per body), for the records and ``summary.json``; empty
+        by default. Does not block; valid after :meth:`close` too."""
+        return {}
 
     # -- backend hooks -----------------------------------------------------------------------
     @abc.abstractmethod

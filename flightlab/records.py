@@ -246,6 +246,11 @@ class FlightRecorder:
         )
         self.commit()
 
+    def set_meta(self, key: str, value: Any) -> None:
+        """Record (or replace) one ``meta`` entry, ``value`` as JSON; commits at once."""
+        self._db.execute("INSERT OR REPLACE INTO meta VALUES (?, ?)", (key, json.dumps(value)))
+        self.commit()
+
     def _maybe_commit(self) -> None:
         if time.monotonic() - self._last_commit >= self.commit_every_s:
             self.commit()

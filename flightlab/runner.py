@@ -83,6 +83,7 @@ def run_flight(
             backend=backend,
             policy=policy_name,
             run_dir=str(run_dir),
+            plant=plant.stats(),
         )
         write_json_atomic(run_dir / "summary.json", summary)
         raise

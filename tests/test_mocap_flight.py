@@ -298,7 +298,7 @@ def test_wrong_payloads_are_dropped_and_reported_once(tmp_path, kind):
     world = World(path, mp.PublishFaults(bad_at_s=0.5, bad_kind=kind, bad_every=5))
     try:
         code, run_dir = fly_mocap(path, tmp_path, world)
-        sent_bad = world.pub.sent
+        bad_sent = list(world.pub.bad_sent)  # some after the flight's session closed
     finally:
         world.close()
     assert code == errors.EXIT_OK, summary(run_dir)["reason"]
@@ -306,4 +306,10 @@ def test_wrong_payloads_are_dropped_and_reported_once(tmp_path, kind):
     assert sorted(e["agent"] for e in ev) == [0, 1], ev  # once per body
     assert all(e["response"] == "warn" and "dropped" in e["message"] for e in ev)
     assert ("payload version 2" if kind == "version" else "47 bytes") in ev[0]["message"]
-    assert min(sent_bad) > 0
+    # counted per body and kind, in summary.json and in the records alike
+    counts = summary(run_dir)["plant"]["mocap"]
+    assert counts == load_records(run_dir).meta["plant"]["mocap"]
+    for body, sent in zip(("cf1", "cf2"), bad_sent):
+        dropped = counts[body]["dropped"]
+        assert set(dropped) == {kind} and sent / 2 <= dropped[kind] <= sent, (dropped, sent)
+        assert counts[body]["used"] > 100 and counts[body]["forwarded"] > 100
