@@ -65,8 +65,9 @@ class MocapSimPlant(Plant):
         next_t = time.monotonic()
         while not self._stop.is_set():
             with self._lock:
-                x = self.sim.true_state
-                t = self.sim.sim_time_s + self._offset_wall_s
+                now = self.clock.now()
+                x = self.sim.state_at(now)  # the present, as a mocap system measures it
+            t = now + self._offset_wall_s
             poses = np.column_stack([x[:, :2], np.zeros(len(x)), x[:, 2]])
             self.publisher.publish(poses, t)
             next_t += period

@@ -100,6 +100,24 @@ class SimPlant(Plant):
         """Simulated time, s."""
         return self._t
 
+    def state_at(self, t_s: float) -> np.ndarray:
+        """The true state ``(N, 3)`` at plant time ``t_s`` (from :attr:`sim_time_s` on), as the
+        vehicles move between the simulator's steps: the whole steps that :meth:`observe` would
+        take, then the exact arc of the next step's velocity for the rest. Advances nothing; what
+        a motion-capture system sees of a real-time sim (:mod:`drivers.mocap_sim`)."""
+        x = self._x.copy()
+        vel, cmd = self._vel.copy(), self._cmd.copy()
+        vel[self._locked] = 0.0
+        cmd[self._locked] = 0.0
+        rest = t_s - self._t
+        while rest > 1e-12 and (vel.any() or cmd.any()):
+            h = min(self.dt_s, rest)
+            v = vel + self._lag * (cmd - vel)
+            for i in range(self.n_agents):
+                x[i] = dynamics.step_reference(*x[i], *v[i], h)
+            vel, rest = v, rest - h
+        return x
+
     # -- lifecycle hooks ---------------------------------------------------------------------
     def _do_connect(self) -> None:
         self._t = self._clock.now() if self._realtime else 0.0

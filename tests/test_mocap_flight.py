@@ -186,6 +186,36 @@ def test_external_poses_arrive_and_correct_a_drifting_estimator(tmp_path):
     assert np.isfinite(snap_pose).all() and abs(np.linalg.norm(snap_pose[3:]) - 1.0) < 1e-5
 
 
+# -- the rehearsal: --backend sim --mocap zenoh ------------------------------------------------
+def test_the_sim_rehearsal_is_fed_from_zenoh_and_flies_the_sims_flight(tmp_path):
+    """The sim's truth out over zenoh and back: the obstacles mission's first 80 steps as plain
+    --backend sim flies them, at the Crazyflie parity bounds, each observation a pose that came
+    over zenoh (its age is the pose's, not zero; the poses were counted per body)."""
+    path = write_mission(tmp_path, "obstacles", episodes={"count": 1, "max_steps": 80})
+    run_dir = tmp_path / "rehearsal"
+    argv = ["fly", str(path), "--backend", "sim", "--mocap", f"zenoh:{free_endpoint()}"]
+    code = main([*argv, "--run-dir", str(run_dir), "--quiet", "--rerun", "off"])
+    assert code == errors.EXIT_OK, summary(run_dir)["reason"]
+    s = summary(run_dir)
+    assert s["backend"] == "sim" and s["outcome"] == "completed"
+    sim_dir = fly_sim(path, tmp_path)
+    d, steps, sim_steps = compare_with_sim(run_dir, sim_dir)
+    p95, worst = assert_matches_sim(d)
+    assert steps == sim_steps == [80]
+    # fed from zenoh: every body's poses counted at about the mocap rate, none dropped
+    wall = s["wall_s"]
+    for body in ("cf1", "cf2"):
+        c = s["plant"]["mocap"][body]
+        assert c["dropped"] == {} and c["used"] == c["received"] > 80 * wall, (c, wall)
+        assert c["published"] >= c["received"]
+    assert summary(sim_dir)["plant"] == {}
+    rec, plain = load_records(run_dir), load_records(sim_dir)
+    age = rec.t_s[:, None] - rec.stamp
+    print(f"rehearsal: p95 {p95:.4f} m, max {worst:.4f} m, age p99 {np.percentile(age, 99):.4f} s")
+    assert np.all(age > 0.0) and np.percentile(age, 99) < 0.03, age  # a 100 Hz stream's age
+    assert np.all(plain.t_s[:, None] - plain.stamp == 0.0)
+
+
 # -- faults -------------------------------------------------------------------------------------
 def test_publisher_killed_mid_flight_holds_then_lands_within_the_limits(tmp_path):
     path = short_mission(tmp_path, steps=200)

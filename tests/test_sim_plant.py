@@ -57,6 +57,27 @@ def test_realtime_mode_integrates_elapsed_time():
     np.testing.assert_allclose(moved, 0.5, atol=1e-9)
 
 
+def test_state_at_is_the_motion_between_steps_and_agrees_with_the_steps():
+    mission = make_mission(sim={"mode": "realtime", "lag_tau_s": 0.2})
+    clock = ManualClock()
+    plant = SimPlant.from_mission(mission, clock=clock)
+    with flight(plant):
+        plant.begin_episode(mission.starts)
+        plant.command(np.array([[0.5, 0.8], [0.3, -1.0]]))
+        t0, dt = plant.sim_time_s, plant.dt_s
+        ahead = [plant.state_at(t0 + k * dt) for k in (1, 2, 3)]
+        half = plant.state_at(t0 + 0.5 * dt)
+        assert np.array_equal(plant.state_at(t0), plant.true_state)
+        for k in (1, 2, 3):  # the steps the plant then takes: the same states
+            clock.advance(dt)
+            plant.observe()
+            np.testing.assert_allclose(plant.true_state, ahead[k - 1], atol=1e-12)
+    # between steps, on the arc: beyond the step's start, short of its end
+    d_half = np.linalg.norm(half[:, :2] - mission.starts[:, :2], axis=1)
+    d_full = np.linalg.norm(ahead[0][:, :2] - mission.starts[:, :2], axis=1)
+    assert np.all(d_half > 0.4 * d_full) and np.all(d_half < 0.6 * d_full)
+
+
 def test_lag_slows_velocity_tracking():
     fast = make_mission()
     slow = fast.replace(sim=Sim(lag_tau_s=0.5))
