@@ -279,12 +279,17 @@ class VcfTruth:
         self.lock = threading.Lock()
         self._poses: list[Pose | None] = [None] * len(self.bodies)
         self._session = open_session("peer", connect, ())
-        self._subs = [
-            self._session.declare_subscriber(
-                TRUTH_KEY.replace("{body}", b), lambda s, i=i: self._on(i, s)
-            )
-            for i, b in enumerate(self.bodies)
-        ]
+        self._subs: list = []
+        try:
+            for i, b in enumerate(self.bodies):
+                self._subs.append(
+                    self._session.declare_subscriber(
+                        TRUTH_KEY.replace("{body}", b), lambda s, i=i: self._on(i, s)
+                    )
+                )
+        except BaseException:
+            self.close()
+            raise
 
     def _on(self, i: int, sample: object) -> None:
         pose = decode(sample.payload.to_bytes())  # type: ignore[attr-defined]
@@ -300,10 +305,13 @@ class VcfTruth:
         return out, max(p.t_s for p in got)  # type: ignore[union-attr]
 
     def close(self) -> None:
-        for s in self._subs:
+        """Undeclare the subscribers and close the session (idempotent)."""
+        subs, self._subs = self._subs, []
+        for s in subs:
             s.undeclare()
-        self._subs = []
-        self._session.close()
+        session, self._session = self._session, None
+        if session is not None:
+            session.close()
 
 
 class TruthPublisher:

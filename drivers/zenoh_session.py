@@ -24,16 +24,17 @@ from flightlab.errors import ConfigError, PlantError
 from flightlab.settings.mocap import DEFAULT_ENDPOINT, check_endpoint
 
 
-def parse_mocap_flag(text: str) -> str | None:
-    """The endpoint of ``--mocap zenoh[:ENDPOINT]`` (None for plain ``zenoh``)."""
+def parse_mocap_flag(text: str, flag: str = "--mocap") -> str | None:
+    """The endpoint of ``--mocap zenoh[:ENDPOINT]`` (None for plain ``zenoh``); errors name
+    ``flag`` (the same form is taken by ``--listen`` and ``--truth``)."""
     kind, sep, endpoint = text.partition(":")
     if kind != "zenoh":
         raise ConfigError(
-            "--mocap", f"{text!r}: the mocap transport is zenoh; write zenoh or zenoh:ENDPOINT"
+            flag, f"{text!r}: the mocap transport is zenoh; write zenoh or zenoh:ENDPOINT"
         )
     if not sep:
         return None
-    check_endpoint("--mocap", endpoint)
+    check_endpoint(flag, endpoint)
     return endpoint
 
 

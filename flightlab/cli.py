@@ -359,7 +359,7 @@ def cmd_vcf(args: argparse.Namespace) -> int:
     from drivers.zenoh_session import parse_mocap_flag
 
     try:
-        endpoint = parse_mocap_flag(args.truth) or "tcp/127.0.0.1:7448"
+        endpoint = parse_mocap_flag(args.truth, "--truth") or "tcp/127.0.0.1:7448"
         truth = TruthPublisher(server, [v.name for v in vehicles], [endpoint]).start()
     except BaseException:
         server.stop()
@@ -393,6 +393,8 @@ def cmd_mocap_publish(args: argparse.Namespace) -> int:
 
         mission = mission_from_data(data)
         rec = load_records(run)
+        if len(rec.t_s) == 0:
+            raise ConfigError("--from-run", f"{run} has no recorded ticks to replay")
         truth: object = mp.RunTruth(rec.state, rec.t_s)
     else:
         if not args.source or not args.mission:
@@ -423,17 +425,17 @@ def cmd_mocap_publish(args: argparse.Namespace) -> int:
         bad_at_s=args.bad_payload_at,
         bad_kind=args.bad_kind,
     )
-    listen = parse_mocap_flag(args.listen) if args.listen else None
+    listen = parse_mocap_flag(args.listen, "--listen") if args.listen else None
     listen = listen or (mission.mocap.connect[0] if mission.mocap.connect else "tcp/127.0.0.1:7447")
     rate = args.rate or mission.mocap.rate_hz
+    truth_ep = parse_mocap_flag(args.truth, "--truth") if args.truth else None
     pub = mp.PosePublisher(mission.mocap, bodies, listen=[listen])
     pub.open()
     stop = threading.Event()
     try:
         if truth is None:
             if args.source == "vcf":
-                where = parse_mocap_flag(args.truth) if args.truth else None
-                truth = mp.VcfTruth(bodies, [where or "tcp/127.0.0.1:7448"])
+                truth = mp.VcfTruth(bodies, [truth_ep or "tcp/127.0.0.1:7448"])
             else:
                 truth = mp.SimTruth(mission)
         keys = ", ".join(mission.mocap.key_of(b) for b in bodies)

@@ -3,14 +3,19 @@ mission section, the source and publisher on real loopback sessions, and the CLI
 
 from __future__ import annotations
 
+import json
 import math
+import os
 import socket
 import struct
+import subprocess
+import sys
 import threading
 import time
 
 import numpy as np
 import pytest
+import yaml
 
 from drivers.mocap import MocapSource, agreement_problem
 from drivers.mocap_health import BodyHealth
@@ -19,8 +24,11 @@ from drivers.mocap_publish import PosePublisher, PublishFaults, bad_payload, str
 from flightlab import errors
 from flightlab.cli import main
 from flightlab.errors import ConfigError, PlantError
+from flightlab.records import load_records
 from flightlab.settings.mocap import Mocap
-from tests.conftest import make_mission
+from tests.conftest import ROOT, make_mission
+from tests.test_crazyflie import distance_to_path
+from tests.test_hostile_input import assert_bad_input
 
 
 def free_endpoint():
@@ -279,3 +287,150 @@ def test_bad_mocap_flags_get_one_line_and_exit_2(argv, match, capsys, tmp_path):
     assert main(argv) == errors.EXIT_BAD_INPUT
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and match in err, err
+
+
+# -- flightlab mocap publish, as a process ------------------------------------------------------
+class Collector:
+    """Every payload on ``mocap/*/pose`` at ``endpoint``: ``(key, rx_s, raw)`` (a callback
+    subscriber, undeclared by :meth:`close`)."""
+
+    def __init__(self, endpoint, key="mocap/*/pose"):
+        from drivers.zenoh_session import open_session
+
+        self.got = []
+        self.lock = threading.Lock()
+        self.session = open_session("peer", [endpoint], ())
+        self.sub = self.session.declare_subscriber(key, self._on)
+
+    def _on(self, sample):
+        with self.lock:
+            self.got.append((str(sample.key_expr), time.monotonic(), sample.payload.to_bytes()))
+
+    def close(self):
+        self.sub.undeclare()
+        self.session.close()
+
+    def poses(self, key):
+        with self.lock:
+            return [(t, decode(raw)) for k, t, raw in self.got if k == key]
+
+
+def publish(*args):
+    cmd = [sys.executable, "-m", "flightlab.cli", "mocap", "publish", *map(str, args)]
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    return subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+
+
+def collect(proc, ep, timeout_s=60.0):
+    """Subscribe at ``ep`` while ``proc`` publishes; its output, and what arrived."""
+    col = Collector(ep)
+    try:
+        out, err = proc.communicate(timeout=timeout_s)
+    finally:
+        col.close()
+    assert proc.returncode == 0, err
+    return out, col
+
+
+def rate_of(poses):
+    t = np.array([rx for rx, _ in poses])
+    return (len(t) - 1) / (t[-1] - t[0])
+
+
+def test_publish_from_sim_streams_the_missions_flight_at_the_rate():
+    ep = free_endpoint()
+    out, col = collect(publish("--from", "sim", ROOT / "missions/obstacles.yaml", "--rate", 50,
+                               "--listen", f"zenoh:{ep}", "--duration", 2.5), ep)  # fmt: skip
+    assert "publishing mocap/cf1/pose, mocap/cf2/pose at 50 Hz" in out
+    mission = make_mission("obstacles")
+    path = expert_path(mission, steps=100)  # 5 s: longer than the stream
+    for i, body in enumerate(("cf1", "cf2")):
+        got = col.poses(f"mocap/{body}/pose")
+        assert len(got) > 40 and rate_of(got) == pytest.approx(50.0, rel=0.15), len(got)
+        poses = [p for _, p in got]
+        assert all(p.valid and p.quality == 1.0 for p in poses)
+        frames = [p.frame for p in poses]
+        assert frames == sorted(frames) and len(set(frames)) == len(frames)
+        # the mission's simulated flight: on the expert's path, and along it
+        xy = np.array([p.position[:2] for p in poses])
+        assert distance_to_path(xy, path[:, i, :2]).max() < 1e-3
+        assert xy[-1, 0] > xy[0, 0] + 0.3  # the agents fly along +x
+        assert abs(time.time() - poses[-1].t_s) < 5.0  # Unix time of the measurement
+    assert col.poses("mocap/cf3/pose") == []
+
+
+def test_publish_from_run_replays_the_recorded_states(tmp_path):
+    run = tmp_path / "run"
+    data = mission_data_for_run()
+    path = tmp_path / "m.yaml"
+    path.write_text(yaml.safe_dump(data))
+    assert main(["fly", str(path), "--run-dir", str(run), "--quiet", "--rerun", "off"]) == 0
+    rec = load_records(run)
+    ep = free_endpoint()
+    out, col = collect(publish("--from-run", run, "--rate", 100, "--listen", f"zenoh:{ep}"), ep)
+    frames = int(out.split("published ")[1].split()[0])
+    span_s = rec.t_s[-1] - rec.t_s[0]
+    assert frames == pytest.approx(100 * span_s, rel=0.15), (frames, span_s)
+    for i, body in enumerate(("cf1", "cf2")):
+        got = col.poses(f"mocap/{body}/pose")
+        assert rate_of(got) == pytest.approx(100.0, rel=0.15)
+        xy = np.array([p.position[:2] for _, p in got])
+        yaw = np.array([p.yaw_rad for _, p in got])
+        recorded = rec.state[:, i]
+        # every pose is one of the recorded states (float32 on the wire), in their order
+        d = np.linalg.norm(xy[:, None, :] - recorded[None, :, :2], axis=-1)
+        k = d.argmin(axis=1)
+        assert d.min(axis=1).max() < 1e-5 and np.all(np.diff(k) >= 0)
+        np.testing.assert_allclose(yaw, recorded[k, 2], atol=1e-5)
+        assert k[-1] >= len(recorded) - 3  # to the end of the run
+
+
+def expert_path(mission, steps):
+    """The true states ``(steps + 1, N, 3)`` of the mission's policy flown on the lockstep sim
+    without a safety chain (what ``--from sim`` streams)."""
+    from drivers.sim import SimPlant
+    from flightlab.plant import flight
+    from flightlab.policies import make_policy
+
+    plant = SimPlant.from_mission(mission)
+    policy = make_policy(mission, mission.policy.type)
+    with flight(plant):
+        obs = plant.begin_episode(mission.starts)
+        policy.reset(0)
+        states = [plant.true_state]
+        for _ in range(steps):
+            plant.command(np.clip(policy.act(obs), plant.low, plant.high))
+            obs = plant.observe()
+            states.append(plant.true_state)
+    return np.array(states)
+
+
+def mission_data_for_run():
+    from tests.conftest import mission_data
+
+    data = mission_data("connectivity")
+    data["episodes"] = {"count": 1, "max_steps": 30}
+    return data
+
+
+@pytest.mark.parametrize(
+    "argv, words",
+    [
+        (["--from-run", "/nonexistent/run"], ["--from-run:", "no readable mission.json"]),
+        (["--from-run", "EMPTY"], ["no flight records here"]),
+        (["--from", "sim", "missions/connectivity.yaml", "--from-run", "EMPTY"], ["--from-run:"]),
+        (["--from", "sim", "missions/nope.yaml"], ["nope.yaml"]),
+        (["--from", "sim", "missions/connectivity.yaml", "--rate", "0"], ["--rate", "above 0"]),
+        (["--from", "sim", "missions/connectivity.yaml", "--listen", "tcp/127.0.0.1:7447"],
+         ["--listen:", "write zenoh or zenoh:ENDPOINT"]),
+        (["--from", "vcf", "missions/connectivity.yaml", "--truth", "zenoh:tcp/x"],
+         ["--truth:", "not a zenoh endpoint"]),
+        (["--from", "sim", "missions/connectivity.yaml", "--jump-body", "cf9"],
+         ["--jump-body:", "cf9"]),
+    ],
+)  # fmt: skip
+def test_bad_publish_flags_and_paths_get_one_line_and_exit_2(argv, words, capsys, tmp_path):
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "empty" / "mission.json").write_text(json.dumps(make_mission().to_data()))
+    argv = [str(tmp_path / "empty") if a == "EMPTY" else a for a in argv]
+    assert_bad_input(capsys, ["mocap", "publish", *argv], *words)
