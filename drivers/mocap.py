@@ -210,11 +210,12 @@ class MocapSource:
         with self.lock:
             self._forward[agent] = forward
 
-    def rebase(self) -> None:
-        """The vehicles were moved on purpose (a simulator's reset): restart the jump checks."""
+    def rebase(self, since_wall_s: float = -math.inf) -> None:
+        """The vehicles were moved on purpose at ``since_wall_s`` (Unix s; a simulator's reset):
+        restart the jump checks, and use no pose measured before then."""
         with self.lock:
             for h in self.health:
-                h.rebase()
+                h.rebase(since_wall_s)
 
     # -- every tick ---------------------------------------------------------------------------
     def latest(self) -> tuple[np.ndarray, np.ndarray]:

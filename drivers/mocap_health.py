@@ -62,6 +62,7 @@ class BodyHealth:
         self._jump_s: float | None = None
         self._low_since_s: float | None = None
         self._rate_warned = False
+        self._since_t_s = -math.inf
 
     # -- as payloads arrive -------------------------------------------------------------------
     def feed(self, pose: Pose, rx_s: float) -> bool:
@@ -74,6 +75,8 @@ class BodyHealth:
         last = self.last
         if last is not None and pose.t_s < last.t_s:
             return False  # out of order: the newer one is already in
+        if pose.t_s < self._since_t_s:
+            return False  # measured before the vehicle was moved on purpose
         self.arrivals.append(rx_s)
         if math.isnan(self.first_rx_s):
             self.first_rx_s = rx_s
@@ -126,18 +129,24 @@ class BodyHealth:
                 )
             )
 
-    def rebase(self) -> None:
-        """Forget the last pose for the jump check (the vehicle was moved on purpose)."""
+    def rebase(self, since_t_s: float = -math.inf) -> None:
+        """The vehicle was moved on purpose at ``since_t_s`` (the poses' time, Unix s): forget
+        the last pose for the jump check, and use no pose measured before then (one still in
+        flight shows where the vehicle was, and would look like a jump)."""
         self.last = None
         self._anchor = None
         self._jump_s = None
+        self._since_t_s = since_t_s
 
     # -- once a tick --------------------------------------------------------------------------
     def rate(self, now: float) -> tuple[float, float]:
         """Poses used per second over the last ``rate_window_s``, and the jitter (standard
         deviation of their intervals), s."""
         w = self.cfg.rate_window_s
-        times = [t for t in self.arrivals if now - t <= w]
+        arrivals = self.arrivals
+        while arrivals and now - arrivals[0] > w:
+            arrivals.popleft()  # out of the window for good (``now`` only moves forward)
+        times = [t for t in arrivals if now - t <= w]
         if len(times) < 2:
             return len(times) / w, math.nan
         return len(times) / w, float(np.std(np.diff(times)))

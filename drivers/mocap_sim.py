@@ -95,11 +95,12 @@ class MocapSimPlant(Plant):
         self.sim.takeoff()
 
     def _do_begin_episode(self, starts: np.ndarray) -> Observation:
-        with self._lock:
+        with self._lock:  # the publishing thread reads the time and the state under it too
             self.sim.begin_episode(starts)
-            since = self.sim.sim_time_s + self._offset_wall_s
-        self.source.rebase()  # the simulator put the agents at their starts
-        self.source.wait_for_poses(since_wall_s=since - 1e-3)  # the wire has microseconds
+            # the first pose of the reset world; the wire has microseconds
+            since = self.sim.sim_time_s + self._offset_wall_s - 1e-6
+        self.source.rebase(since)  # the simulator put the agents at their starts
+        self.source.wait_for_poses(since_wall_s=since)
         self.source.check_agreement(self.sim.true_state[:, :2])
         return self._do_observe()
 

@@ -134,6 +134,15 @@ def test_a_1_m_jump_is_untrusted_until_back_and_lands_after_jump_land_s():
     assert mon.status(3.2) == (True, [])
 
 
+def test_after_a_rebase_poses_measured_before_it_are_not_used_and_no_jump_is_seen():
+    mon = BodyHealth("cf1", 0, Mocap())
+    feed_stream(mon, 0.0, 0.5, 100.0, x=lambda t: 1.0)  # where the vehicle was
+    mon.rebase(since_t_s=1000.5)  # moved to x = 0 on purpose at 1000.5 (Unix s)
+    assert not mon.feed(Pose(0, 1000.499, (1.0, 0.0, 0.5)), rx_s=0.501)  # still in flight
+    feed_stream(mon, 0.5, 1.0, 100.0, x=lambda t: 0.0)
+    assert mon.last.position[0] == 0.0 and mon.status(1.0) == (True, [])
+
+
 def test_invalid_and_low_quality_poses_are_not_used():
     mon = BodyHealth("cf1", 0, Mocap(min_quality=0.5))
     assert not mon.feed(Pose(0, 1.0, (0, 0, 0), valid=False), 0.0)
