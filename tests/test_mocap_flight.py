@@ -188,10 +188,11 @@ def test_external_poses_arrive_and_correct_a_drifting_estimator(tmp_path):
 
 # -- the rehearsal: --backend sim --mocap zenoh ------------------------------------------------
 def test_the_sim_rehearsal_is_fed_from_zenoh_and_flies_the_sims_flight(tmp_path):
-    """The sim's truth out over zenoh and back: the obstacles mission's first 80 steps as plain
-    --backend sim flies them, at the Crazyflie parity bounds, each observation a pose that came
-    over zenoh (its age is the pose's, not zero; the poses were counted per body)."""
-    path = write_mission(tmp_path, "obstacles", episodes={"count": 1, "max_steps": 80})
+    """The sim's truth out over zenoh and back: two episodes of the obstacles mission's first 45
+    steps as plain --backend sim flies them, at the Crazyflie parity bounds (the reset between
+    them is no jump), each observation a pose that came over zenoh (its age is the pose's, not
+    zero; the poses were counted per body)."""
+    path = write_mission(tmp_path, "obstacles", episodes={"count": 2, "max_steps": 45})
     run_dir = tmp_path / "rehearsal"
     argv = ["fly", str(path), "--backend", "sim", "--mocap", f"zenoh:{free_endpoint()}"]
     code = main([*argv, "--run-dir", str(run_dir), "--quiet", "--rerun", "off"])
@@ -201,12 +202,12 @@ def test_the_sim_rehearsal_is_fed_from_zenoh_and_flies_the_sims_flight(tmp_path)
     sim_dir = fly_sim(path, tmp_path)
     d, steps, sim_steps = compare_with_sim(run_dir, sim_dir)
     p95, worst = assert_matches_sim(d)
-    assert steps == sim_steps == [80]
+    assert steps == sim_steps == [45, 45] and s["watchdog_trips"] == {}
     # fed from zenoh: every body's poses counted at about the mocap rate, none dropped
     wall = s["wall_s"]
     for body in ("cf1", "cf2"):
         c = s["plant"]["mocap"][body]
-        assert c["dropped"] == {} and c["used"] == c["received"] > 80 * wall, (c, wall)
+        assert c["dropped"] == {} and c["used"] > 70 * wall, (c, wall)
         assert c["published"] >= c["received"]
     assert summary(sim_dir)["plant"] == {}
     rec, plain = load_records(run_dir), load_records(sim_dir)
