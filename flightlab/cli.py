@@ -333,6 +333,7 @@ def cmd_vcf(args: argparse.Namespace) -> int:
             lock_at_s=args.lock_at,
             mute=args.mute,
             no_positioning=args.no_positioning,
+            estimate_drift_m_s=args.estimate_drift,
             battery_start_v=args.battery_start,
             battery_drain_v_per_s=args.battery_drain,
             seed=args.seed,
@@ -708,6 +709,13 @@ def build_parser() -> argparse.ArgumentParser:
     vcf_p.add_argument("--mute", action="store_true", help="never answer (a silent peer)")
     vcf_p.add_argument(
         "--no-positioning", action="store_true", help="the position estimate never settles"
+    )
+    vcf_p.add_argument(
+        "--estimate-drift",
+        type=_nonneg_float,
+        default=0.0,
+        metavar="M_S",
+        help="in flight the position estimate drifts along +x at M_S m/s, but for external poses",
     )
     vcf_p.add_argument(
         "--battery-start", type=_nonneg_float, default=4.15, help="battery at power-on, V (4.15)"

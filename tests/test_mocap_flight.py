@@ -115,15 +115,19 @@ def _wait_line(proc, needle, timeout_s=30.0):
 
 @pytest.mark.slow
 def test_three_processes_fly_the_obstacles_mission_on_mocap_and_match_the_sim(tmp_path):
-    """vcf (with its truth on zenoh) | mocap publisher | flightlab fly: the vehicles receive and
-    fuse the external poses, and the flight matches --backend sim at the Crazyflie bounds."""
+    """vcf (with its truth on zenoh) | mocap publisher | flightlab fly: the vehicles, whose own
+    estimates drift in flight, receive and fuse the external poses (the vcf says how many, and
+    that the estimates stayed on the truth), and the flight matches --backend sim at the
+    Crazyflie bounds."""
     path = write_mission(tmp_path, "obstacles", episodes={"count": 1, "max_steps": 400})
     truth, mocap = free_endpoint(), free_endpoint()
     cli = [PY, "-m", "flightlab.cli"]
     vcf = subprocess.Popen(
-        [*cli, "vcf", "--mission", str(path), "--truth", f"zenoh:{truth}"],
+        [*cli, "vcf", "--mission", str(path), "--truth", f"zenoh:{truth}",
+         "--estimate-drift", "0.2"],
         stdout=subprocess.PIPE, text=True, env=ENV,
     )  # fmt: skip
+    vcf_out = ""
     pub = None
     try:
         uris = _wait_line(vcf, "fly with: --uri")[0].split("--uri", 1)[1].strip()
@@ -145,9 +149,20 @@ def test_three_processes_fly_the_obstacles_mission_on_mocap_and_match_the_sim(tm
         for p in (pub, vcf):
             if p is not None:
                 p.send_signal(signal.SIGTERM)
-                p.wait(timeout=10)
+                out, _ = p.communicate(timeout=10)
+                vcf_out = out if p is vcf else vcf_out
     s = summary(run_dir)
     assert s["outcome"] == "completed" and s["success_rate"] == 1.0
+    # the vcf process: every vehicle fused the poses at about the mocap rate, and its estimate,
+    # which drifts 0.2 m/s in flight (2 m over this flight), ended on the truth
+    wall = s["wall_s"]
+    for name in ("cf1", "cf2"):
+        line = next(x for x in vcf_out.splitlines() if x.startswith(f"{name}: "))
+        fused = int(line.split()[1])
+        err_m = float(line.split("estimate ")[1].split()[0])
+        assert fused > 50 * wall and err_m < 0.06 and 0.2 * wall > 1.0, (line, wall)
+    for body, c in s["plant"]["mocap"].items():
+        assert c["forwarded"] > 50 * wall and c["dropped"] == {}, (body, c)
     d, cf_steps, sim_steps = compare_with_sim(run_dir, fly_sim(path, tmp_path))
     p95, worst = assert_matches_sim(d)
     print(f"mocap e2e: steps {cf_steps} vs sim {sim_steps}, p95 {p95:.4f} m, max {worst:.4f} m")
@@ -158,9 +173,9 @@ def test_three_processes_fly_the_obstacles_mission_on_mocap_and_match_the_sim(tm
 
 
 def test_external_poses_arrive_and_correct_a_drifting_estimator(tmp_path):
-    """With an on-board estimate drifting at 0.2 m/s, the forwarded poses keep it on the truth
-    (the drift before forwarding starts is let through by a wide agreement tolerance)."""
-    path = short_mission(tmp_path, agree_tolerance_m=2.0)
+    """With an on-board estimate drifting at 0.2 m/s in flight, the forwarded poses keep it on
+    the truth."""
+    path = short_mission(tmp_path)
     world = World(path, mp.PublishFaults(), vcf_options={})
     for v in world.server.vehicles:
         v.faults.estimate_drift_m_s = 0.2

@@ -93,8 +93,8 @@ class VcfFaults:
     mute: bool = False
     #: No positioning system: the estimator's position variance grows without bound.
     no_positioning: bool = False
-    #: The on-board position estimate drifts along +x at this speed, m/s, except as external
-    #: poses correct it (a vehicle with no positioning deck of its own).
+    #: While the motors run, the on-board position estimate drifts along +x at this speed, m/s,
+    #: except as external poses correct it (a vehicle with no positioning deck of its own).
     estimate_drift_m_s: float = 0.0
     #: Battery voltage at power-on, V, and its drain while the motors run, V/s.
     battery_start_v: float = 4.15
@@ -381,7 +381,8 @@ class Firmware:
         dt = now - self._t_ref
         if dt <= 0.0:
             return
-        self._est_err[0] += self.faults.estimate_drift_m_s * dt
+        if self.faults.estimate_drift_m_s and self.motors_running:
+            self._est_err[0] += self.faults.estimate_drift_m_s * dt
         m = self._motion
         kind = m[0]
         x, y, yaw = self._pose

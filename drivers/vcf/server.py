@@ -14,6 +14,7 @@ or from a shell: ``flightlab vcf --count 2 --port 0`` (:func:`serve_until_interr
 from __future__ import annotations
 
 import heapq
+import math
 import random
 import selectors
 import socket
@@ -227,7 +228,8 @@ class VcfServer:
 
 
 def serve_until_interrupted(server: VcfServer, out: object = None) -> int:
-    """Print the vehicles' URIs, serve until Ctrl-C, SIGTERM or SIGHUP, stop; returns exit code 0."""
+    """Print the vehicles' URIs, serve until Ctrl-C, SIGTERM or SIGHUP, stop, then print each
+    vehicle's external poses fused and its estimate's error; returns exit code 0."""
     import signal
     import sys
 
@@ -248,4 +250,13 @@ def serve_until_interrupted(server: VcfServer, out: object = None) -> int:
         for s, handler in previous.items():
             signal.signal(s, handler)
         server.stop()
+        for k, v in enumerate(server.vehicles):
+            snap = server.snapshot(k)
+            err = math.dist(snap["estimate"], snap["pose"][:2])
+            print(
+                f"{v.name}: {snap['ext_poses_used']} external poses fused; estimate "
+                f"{err:.3f} m from the truth",
+                file=stream,
+                flush=True,
+            )
     return 0
