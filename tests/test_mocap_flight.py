@@ -176,11 +176,13 @@ def test_external_poses_arrive_and_correct_a_drifting_estimator(tmp_path):
     """With an on-board estimate drifting at 0.2 m/s in flight, the forwarded poses keep it on
     the truth."""
     path = short_mission(tmp_path)
-    world = World(path, mp.PublishFaults(), vcf_options={})
+    # the same flight carries payloads of the wrong length (one flight fewer for the suite)
+    world = World(path, mp.PublishFaults(bad_at_s=0.5, bad_kind="length", bad_every=5))
     for v in world.server.vehicles:
         v.faults.estimate_drift_m_s = 0.2
     try:
         code, run_dir = fly_mocap(path, tmp_path, world)
+        bad_sent = list(world.pub.bad_sent)
         snaps = [world.snap(k) for k in range(2)]
         used = [s["ext_poses_used"] for s in snaps]
         err = [np.hypot(*np.subtract(s["estimate"], s["pose"][:2])) for s in snaps]
@@ -199,6 +201,7 @@ def test_external_poses_arrive_and_correct_a_drifting_estimator(tmp_path):
     assert idle == used or all(i >= u for i, u in zip(idle, used))
     snap_pose = snaps[0]["ext_pose"]
     assert np.isfinite(snap_pose).all() and abs(np.linalg.norm(snap_pose[3:]) - 1.0) < 1e-5
+    assert_wrong_payloads_dropped_counted_reported_once(run_dir, "length", bad_sent)
 
 
 # -- the rehearsal: --backend sim --mocap zenoh ------------------------------------------------
@@ -273,6 +276,9 @@ def test_publisher_killed_mid_flight_holds_then_lands_within_the_limits(tmp_path
     assert holds and lands and holds[0]["t_s"] < lands[0]["t_s"]
     assert {e["agent"] for e in lands} <= {0, 1}
     # HOLD from stale_hold_s after the last pose, LAND at stale_land_s (a tick of slack each)
+    # the plant clock is this process's monotonic clock, as the kill's time is
+    hold_after_kill = holds[0]["t_s"] - killed["t"]
+    assert lim.stale_hold_s - 0.02 <= hold_after_kill <= lim.stale_hold_s + 0.15, hold_after_kill
     span = lands[0]["t_s"] - holds[0]["t_s"]
     assert span == pytest.approx(lim.stale_land_s - lim.stale_hold_s, abs=0.15), span
     assert ev[-1]["kind"] == "landing"
@@ -338,16 +344,21 @@ def test_two_bodies_swapped_before_take_off_refuse_naming_both(tmp_path, capsys)
         assert snap["state"] is not SupervisorState.LOCKED
 
 
-@pytest.mark.parametrize("kind", ["version", "length"])
-def test_wrong_payloads_are_dropped_and_reported_once(tmp_path, kind):
+def test_wrong_payloads_are_dropped_and_reported_once(tmp_path):
+    """Payloads of another version mid-flight (the wrong length: the drifting-estimator flight
+    above)."""
     path = short_mission(tmp_path)
-    world = World(path, mp.PublishFaults(bad_at_s=0.5, bad_kind=kind, bad_every=5))
+    world = World(path, mp.PublishFaults(bad_at_s=0.5, bad_kind="version", bad_every=5))
     try:
         code, run_dir = fly_mocap(path, tmp_path, world)
         bad_sent = list(world.pub.bad_sent)  # some after the flight's session closed
     finally:
         world.close()
     assert code == errors.EXIT_OK, summary(run_dir)["reason"]
+    assert_wrong_payloads_dropped_counted_reported_once(run_dir, "version", bad_sent)
+
+
+def assert_wrong_payloads_dropped_counted_reported_once(run_dir, kind, bad_sent):
     ev = [e for e in events(run_dir) if e["kind"] == "mocap_payload"]
     assert sorted(e["agent"] for e in ev) == [0, 1], ev  # once per body
     assert all(e["response"] == "warn" and "dropped" in e["message"] for e in ev)
