@@ -35,7 +35,8 @@ ends where the exact unicycle arc ends; ``vz`` steers the height back to ``fligh
 
 **State and health.** One log block per vehicle carries ``stateEstimate.x/y/z/yaw``, ``pm.vbat``
 and ``supervisor.info``. The pose comes from a :class:`StateSource`: :class:`OnboardEstimate` (the
-vehicle's own estimate from that block) is the default; a motion-capture source can replace it.
+vehicle's own estimate from that block) is the default; :class:`drivers.mocap.MocapSource`
+(motion capture over zenoh, ``--mocap``) replaces it and forwards every pose to the vehicle.
 Log timestamps (the vehicle's ms clock) are mapped onto the plant clock with the lowest observed
 transport delay, less half the link's round-trip time (cflib's pings), so ``age_s`` includes the
 latency, conservatively. ``link_ok`` is false once cflib reports the link lost or no telemetry came
@@ -59,7 +60,7 @@ import logging
 import math
 import threading
 from collections.abc import Callable, Sequence
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -68,7 +69,7 @@ from flightlab import dynamics
 from flightlab.clock import Clock, MonotonicClock
 from flightlab.errors import ConfigError, PlantError
 from flightlab.mission import Mission
-from flightlab.plant import Health, Observation, Plant
+from flightlab.plant import Health, HealthReport, Observation, Plant
 from flightlab.settings.plant import CrazyflieConfig
 
 # cflib reports link errors through logging; the plant turns them into health and errors, so keep
@@ -123,15 +124,24 @@ def describe_supervisor(info: int) -> str:
 
 
 class StateSource(Protocol):
-    """Where the agents' poses come from: the on-board estimate here, motion capture later.
+    """Where the agents' poses come from: the on-board estimate (:class:`OnboardEstimate`) or
+    motion capture (:class:`drivers.mocap.MocapSource`).
 
-    ``latest()`` returns poses ``(N, 3)`` of ``(x_m, y_m, theta_rad)`` and, per agent, the plant
-    clock time at which each was measured, s (``-inf`` before the first measurement).
+    ``start`` runs once the links are connected (before arming) and may refuse the flight with a
+    :class:`PlantError`. ``latest()`` returns poses ``(N, 3)`` of ``(x_m, y_m, theta_rad)`` and,
+    per agent, the plant clock time at which each was measured, s (``-inf`` before the first
+    measurement). ``status(now)`` says per agent whether the estimate is trusted ``(N,)`` and
+    what the watchdog should hear (:class:`~flightlab.plant.HealthReport`). ``stats()`` gives
+    plain-data counts for the flight's records (empty where there are none).
     """
 
     def start(self, plant: CrazyfliePlant) -> None: ...
 
     def latest(self) -> tuple[np.ndarray, np.ndarray]: ...
+
+    def status(self, now: float) -> tuple[np.ndarray, tuple[HealthReport, ...]]: ...
+
+    def stats(self) -> dict[str, Any]: ...
 
     def stop(self) -> None: ...
 
@@ -157,6 +167,14 @@ class OnboardEstimate:
                 state[i] = (x, y, yaw)
                 stamp[i] = link.stamp_s
         return state, stamp
+
+    def status(self, now: float) -> tuple[np.ndarray, tuple[HealthReport, ...]]:
+        """Every estimate trusted (the firmware's own checks show as its supervisor state)."""
+        return np.ones(len(self._links), bool), ()
+
+    def stats(self) -> dict[str, Any]:
+        """Nothing to count beyond the plant's own telemetry."""
+        return {}
 
     def stop(self) -> None:
         """Nothing to release: the telemetry belongs to the plant."""
@@ -419,9 +437,10 @@ class CrazyfliePlant(Plant):
                 quality[i] = min(1.0, recent / expected, lk.radio_quality) if link_ok[i] else 0.0
                 battery[i] = lk.vbat
                 locked[i] = bool(lk.info & (BIT_LOCKED | BIT_CRASHED | BIT_TUMBLED))
-        estimate_ok = np.all(np.isfinite(state), axis=1)
+        trusted, reports = self.source.status(now)
+        estimate_ok = np.all(np.isfinite(state), axis=1) & trusted
         stamp = np.minimum(stamp, now)
-        health = Health(link_ok, quality, battery, estimate_ok, locked)
+        health = Health(link_ok, quality, battery, estimate_ok, locked, reports)
         return Observation(now, state, stamp, health)
 
     def _do_command(self, action: np.ndarray) -> None:
@@ -504,6 +523,12 @@ class CrazyfliePlant(Plant):
         if self._may_spin:
             self._stop_motors()
         self._streaming = False
+
+    def stats(self) -> dict[str, Any]:
+        """The state source's counts: ``{"mocap": {body: {...}}}`` on mocap
+        (:meth:`drivers.mocap.MocapSource.stats`), else empty."""
+        counts = self.source.stats()
+        return {"mocap": counts} if counts else {}
 
     def _do_close(self) -> None:
         self._close_links()
