@@ -16,7 +16,8 @@ Arms: ``rl`` (bounds only) and ``cbf+shield`` (the learned CBF fitted on the dem
 the flightlab run of the same seed, and the shield).
 
 Run: ``python bench/peer_td3.py [--mission missions/collision.yaml] [--arm rl] [--episodes 300]
-[--seeds 0 1 2]`` (needs ``pip install -e '.[bench]'``; one thread per learner).
+[--seeds 0 1 2] [--jobs 3]`` (``--jobs``: seeds side by side; needs ``pip install -e
+'.[bench]'``; one thread per learner).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import multiprocessing as mp
 import os
 import platform
 import tempfile
@@ -114,6 +116,11 @@ def run_seed(mission, arm: str, episodes: int, seed: int, n_eval: int, out: Path
     }
 
 
+def run_seed_from_file(path: str, *args) -> dict:  # noqa: ANN002
+    """:func:`run_seed` on the mission at ``path`` (what a worker process is given)."""
+    return run_seed(load_mission(path), *args)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--mission", default=str(ROOT / "missions/collision.yaml"))
@@ -121,6 +128,7 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=300)
     ap.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     ap.add_argument("--eval-episodes", type=int, default=20)
+    ap.add_argument("--jobs", type=int, default=1, help="seeds run side by side, one core each")
     ap.add_argument("--out", default=None, help="keep the runs here (default: a temporary dir)")
     args = ap.parse_args()
     mission = load_mission(args.mission)
@@ -131,10 +139,14 @@ def main() -> None:
     )
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(args.out or tmp)
-        rows = [
-            run_seed(mission, args.arm, args.episodes, s, args.eval_episodes, out)
-            for s in args.seeds
+        jobs = [
+            (args.mission, args.arm, args.episodes, s, args.eval_episodes, out) for s in args.seeds
         ]
+        if args.jobs > 1:
+            with mp.get_context("spawn").Pool(args.jobs) as pool:
+                rows = pool.starmap(run_seed_from_file, jobs)
+        else:
+            rows = [run_seed_from_file(*job) for job in jobs]
     print(
         f"{mission.name}, arm {args.arm}, {args.episodes} flightlab episodes per seed (the same "
         f"steps for stable-baselines3), final deterministic actor on {args.eval_episodes} "
