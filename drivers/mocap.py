@@ -38,7 +38,7 @@ import numpy as np
 
 from drivers.mocap_health import BodyHealth
 from drivers.mocap_payload import PayloadError, Pose, decode
-from drivers.zenoh_session import open_session
+from drivers.zenoh_session import close_all, open_session
 from flightlab.clock import Clock, MonotonicClock
 from flightlab.errors import PlantError
 from flightlab.mission import Mission
@@ -164,14 +164,8 @@ class MocapSource:
         with self.lock:
             self._forward = [None] * len(self.bodies)
         subs, self._subs = self._subs, []
-        for sub in subs:
-            try:
-                sub.undeclare()
-            except Exception:  # noqa: BLE001 - closing on the way out: the session goes next
-                pass
         session, self._session = self._session, None
-        if session is not None:
-            session.close()
+        close_all(subs, session)
 
     # -- before take-off ----------------------------------------------------------------------
     def wait_for_poses(self, since_wall_s: float = -math.inf) -> None:

@@ -30,7 +30,7 @@ from typing import Protocol
 import numpy as np
 
 from drivers.mocap_payload import SIZE, VERSION, Pose, decode, encode, quat_of_yaw
-from drivers.zenoh_session import open_session
+from drivers.zenoh_session import close_all, open_session
 from flightlab.settings.mocap import Mocap
 
 #: Key of a virtual Crazyflie's ground truth.
@@ -135,14 +135,8 @@ class PosePublisher:
     def close(self) -> None:
         """Undeclare every publisher and close the session (idempotent)."""
         pubs, self._pubs = self._pubs, []
-        for p in pubs:
-            try:
-                p.undeclare()
-            except Exception:  # noqa: BLE001 - closing on the way out: the session goes next
-                pass
         session, self._session = self._session, None
-        if session is not None:
-            session.close()
+        close_all(pubs, session)
 
 
 def bad_payload(kind: str, good: bytes) -> bytes:
@@ -307,11 +301,8 @@ class VcfTruth:
     def close(self) -> None:
         """Undeclare the subscribers and close the session (idempotent)."""
         subs, self._subs = self._subs, []
-        for s in subs:
-            s.undeclare()
         session, self._session = self._session, None
-        if session is not None:
-            session.close()
+        close_all(subs, session)
 
 
 class TruthPublisher:

@@ -16,7 +16,8 @@ Example::
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
+from typing import Any
 
 import zenoh
 
@@ -74,3 +75,16 @@ def open_session(
             f"cannot open a zenoh session ({where}): {first}; is the port taken by another "
             "process? pick another endpoint (--mocap zenoh:tcp/127.0.0.1:PORT)"
         ) from None
+
+
+def close_all(entities: Iterable[Any], session: zenoh.Session | None) -> None:
+    """Undeclare ``entities`` (subscribers, publishers), then close ``session``: a zenoh entity
+    outlives its Python object otherwise. Closing on the way out goes on past an entity that
+    fails to undeclare (the session's close takes it down with it)."""
+    for entity in entities:
+        try:
+            entity.undeclare()
+        except Exception:  # noqa: BLE001 - closing on the way out: the session goes next
+            pass
+    if session is not None:
+        session.close()
