@@ -82,7 +82,11 @@ class LearnedPolicy:
         try:
             n_obs, n_act = int(d["obs_dim"]), int(d["act_dim"])
             actor = Actor(n_obs, n_act, tuple(d["mission"]["td3"]["hidden"]))
-            actor.load_state_dict(d.get("best_actor") or d["td3"]["actor"])
+            # The best actor kept, else the one the run delivers (training.deliver; runs made
+            # before that setting delivered the latest weights).
+            deliver = d["mission"].get("training", {}).get("deliver", "actor")
+            latest = d["td3"]["actor_target" if deliver == "target" else "actor"]
+            actor.load_state_dict(d.get("best_actor") or latest)
         except (KeyError, RuntimeError, ValueError, TypeError, EOFError) as err:
             raise DataError(
                 f"{p}: not a flightlab training checkpoint ({type(err).__name__})"

@@ -44,7 +44,15 @@ from flightlab.records import load_records, write_json_atomic
 from flightlab.rollout import BatchRollout, Step, goto_success
 from flightlab.settings.learning import TD3Config
 from flightlab.task import Task
-from flightlab.td3 import TD3, ExplorationNoise, NStepWriter, ReplayBuffer, from_action, to_action
+from flightlab.td3 import (
+    TD3,
+    ExplorationNoise,
+    InferenceActor,
+    NStepWriter,
+    ReplayBuffer,
+    from_action,
+    to_action,
+)
 from flightlab.telemetry import NullTrainingTelemetry, TrainingTelemetry
 from flightlab.train_figures import batch_line, run_figures
 from flightlab.transitions import add_transitions
@@ -291,7 +299,7 @@ class Trainer:
         else:
             starts = self.eval_starts(chain, n)
         sim = create_vec_sim("sim", m, n_envs, seed=int(self.rng.integers(2**31)))
-        actor = self.agent.inference_actor()
+        actor = self.agent.inference_actor() if explore else self._delivered_inference()
         learn_per_step = record and explore and t.update_schedule == "step"
         owed = 0.0  # updates due but not yet run (td3.utd per environment step)
         noise = ExplorationNoise(
@@ -393,7 +401,10 @@ class Trainer:
             t0 = self._clocks()
             n = min(self.tcfg.batch_episodes, episodes - len(self.episodes))
             steps_before = self.total_steps
+            for_fit = self.refits  # the CBF fit this batch flies with
             batch = self.fly_episodes(n, chain, explore=True)
+            for ep in batch:
+                ep["cbf_refits"] = for_fit
             score = (
                 float(np.mean([e["success"] for e in batch])),
                 float(np.mean([e["return"] for e in batch])),
@@ -406,7 +417,7 @@ class Trainer:
                 and score >= self.best_score
             ):
                 self.best_score = score
-                self.best_actor = {k: v.clone() for k, v in self.agent.actor.state_dict().items()}
+                self.best_actor = self._delivered_weights()
             metrics = self.last_metrics
             if self.tcfg.update_schedule == "batch" and self._may_learn():
                 metrics = self._updates(int(self.cfg.utd * (self.total_steps - steps_before)))
@@ -421,6 +432,7 @@ class Trainer:
                 and self.tcfg.refit_every
                 and self.batches % self.tcfg.refit_every == 0
                 and len(self.window)
+                and len(self.episodes) + len(batch) < episodes  # not after the last batch
             ):
                 self._refit(pending)
                 chain = self._chain(pending)
@@ -481,6 +493,16 @@ class Trainer:
             )
         return metrics
 
+    def _delivered_module(self) -> torch.nn.Module:
+        """The actor the run evaluates and delivers (``training.deliver``)."""
+        return self.agent.actor_target if self.tcfg.deliver == "target" else self.agent.actor
+
+    def _delivered_inference(self) -> InferenceActor:
+        return InferenceActor.from_actor(self._delivered_module())
+
+    def _delivered_weights(self) -> dict:
+        return {k: v.clone() for k, v in self._delivered_module().state_dict().items()}
+
     def _evaluate(self, chain: SafetyChain, episodes: int) -> dict[str, Any]:
         """The deterministic actor on ``eval_episodes`` seeded perturbed starts (the same starts
         at every evaluation); keeps it as the best actor if it scores best so far."""
@@ -491,7 +513,7 @@ class Trainer:
         )
         if score >= self.best_score:
             self.best_score = score
-            self.best_actor = {k: v.clone() for k, v in self.agent.actor.state_dict().items()}
+            self.best_actor = self._delivered_weights()
         return {
             "batch": self.batches,
             "episodes": episodes,
@@ -517,7 +539,6 @@ class Trainer:
                 ep.update(
                     episode=len(self.episodes),
                     batch=self.batches,
-                    cbf_refits=self.refits,
                     wall_s=round(self.wall_s, 3),
                 )
                 self.episodes.append(ep)
@@ -559,11 +580,18 @@ class Trainer:
         n_eval = self.tcfg.eval_episodes
         evals = self.fly_episodes(n_eval, chain, False, record=False)
         best_evals = evals
+        delivered = self._delivered_module()
         if self.best_actor is not None:
-            current = {k: v.clone() for k, v in self.agent.actor.state_dict().items()}
-            self.agent.actor.load_state_dict(self.best_actor)
+            current = self._delivered_weights()
+            delivered.load_state_dict(self.best_actor)
             best_evals = self.fly_episodes(n_eval, chain, False, record=False)
-            self.agent.actor.load_state_dict(current)
+            delivered.load_state_dict(current)
+        online = None  # the latest weights, beside the delivered target actor
+        if self.tcfg.deliver == "target":
+            current = self._delivered_weights()
+            delivered.load_state_dict(self.agent.actor.state_dict())
+            online = self.fly_episodes(n_eval, chain, False, record=False)
+            delivered.load_state_dict(current)
         summary = {
             "mission": self.base.name,
             "arm": self.arm,
@@ -583,6 +611,12 @@ class Trainer:
             # (success, return) of the best actor kept: of its evaluation (training.eval_every),
             # else of the best batch it flew.
             "best_batch_score": list(self.best_score),
+            # What the run judges itself by (final_success_rate): training.deliver; with
+            # "target", the online actor's latest weights on the same starts beside it.
+            "delivered_actor": self.tcfg.deliver,
+            "online_actor_success_rate": None
+            if online is None
+            else float(np.mean([e["success"] for e in online])),
             # Go-to-goal through the final chain (goto_through_chain): below 1, the chain itself
             # keeps some evaluation starts from their goals.
             "goto_through_chain": self.goto_rate,

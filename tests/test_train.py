@@ -318,6 +318,58 @@ def test_the_deterministic_actor_is_evaluated_after_every_batch(tmp_path):
     assert again[0] == again[1] == evals[-1]["return"]
 
 
+def test_no_cbf_refit_follows_the_last_batch(tmp_path):
+    # refit_every 1, three batches: the initial fit and refits after batches 1 and 2 only, so
+    # the final evaluation flies the CBF of the last batch's training.
+    t = Trainer(tiny_mission(), "cbf", 0, tmp_path / "t")
+    s = t.run(episodes=6).summary
+    assert t.batches == 3 and s["cbf_refits"] == 3
+    refits = [json.loads(x)["cbf_refits"] for x in (tmp_path / "t" / "episodes.jsonl").open()]
+    assert refits == [1, 1, 2, 2, 3, 3]
+    # Continued to 10 episodes: a refit after batch 4, none after batch 5, the new last one.
+    t2 = Trainer(tiny_mission(), "cbf", 0, tmp_path / "t")
+    assert t2.run(episodes=10, resume=True).summary["cbf_refits"] == 4
+
+
+def _zeroed(module):
+    for p in module.parameters():
+        p.data.zero_()  # in place: the flat buffers of the fast learner stay shared
+
+
+@pytest.mark.parametrize("deliver", ["target", "actor"])
+def test_evaluations_fly_the_delivered_actor(tmp_path, deliver):
+    # An actor whose weights are all zero proposes the middle of the action box; the untrained
+    # one does not. Evaluations fly the actor training.deliver names, and only that one.
+    m = tiny_mission()
+    m = m.replace(training=dataclasses.replace(m.training, deliver=deliver, eval_episodes=2))
+    returns = {}
+    for zeroed in ("actor", "actor_target"):
+        t = Trainer(m, "rl", 0, tmp_path / zeroed)
+        _zeroed(getattr(t.agent, zeroed))
+        returns[zeroed] = t._evaluate(t._chain(), 2)["return"]
+        if zeroed == {"target": "actor_target", "actor": "actor"}[deliver]:
+            kept = t.best_actor
+            assert all(float(v.abs().max()) == 0.0 for v in kept.values())
+    ref = Trainer(
+        m.replace(training=dataclasses.replace(m.training, deliver="actor")),
+        "rl",
+        0,
+        tmp_path / "ref",
+    )
+    _zeroed(ref.agent.actor)
+    zero_return = ref._evaluate(ref._chain(), 2)["return"]
+    flown = {"target": "actor_target", "actor": "actor"}[deliver]
+    other = {"actor_target": "actor", "actor": "actor_target"}[flown]
+    assert returns[flown] == zero_return
+    assert returns[other] != zero_return
+
+
+def test_a_target_delivering_run_reports_the_online_actor_beside_it(tmp_path):
+    s = Trainer(tiny_mission(), "rl", 0, tmp_path / "t").run(episodes=2).summary
+    assert s["delivered_actor"] == "target"
+    assert 0.0 <= s["online_actor_success_rate"] <= 1.0
+
+
 @pytest.mark.parametrize("schedule", ["batch", "step"])
 def test_the_update_schedule_decides_which_actor_flies(tmp_path, schedule):
     # No exploration noise and no warm-up: every stored proposal is the flying actor's output.

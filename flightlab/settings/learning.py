@@ -194,8 +194,14 @@ class Training:
     #: reward from the first batch). The same for every arm, so arms differ by their chain only.
     #: Off by default: the learner of record learns from its own flights, as in the paper.
     replay_demos: bool = False
-    #: Batches between refits of the learned CBF with P_RL (0: never refit).
+    #: Batches between refits of the learned CBF with P_RL (0: never refit). There is no refit
+    #: after a run's last batch: the final evaluation flies the chain the actor trained with.
     refit_every: int = spec(5, lo=0)
+    #: The actor a run evaluates, keeps as its best and is judged by: ``target``, TD3's target
+    #: actor (the Polyak average theta' <- tau theta + (1 - tau) theta' of the actor's weights,
+    #: about the last 1 / (tau policy_delay) updates: steadier than the latest weights, which
+    #: one burst of updates can move) or ``actor``, the latest weights.
+    deliver: Literal["actor", "target"] = "target"
     #: Window of training episodes over which the success rate is judged (90 % threshold).
     success_window: int = spec(20, lo=1)
     #: Start-pose noise of the training episodes, m and rad (0: always the mission's starts; the
