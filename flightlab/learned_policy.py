@@ -2,7 +2,7 @@
 comes from.
 
 ``flightlab fly MISSION --policy runs/t/checkpoint.pt`` flies the checkpoint's best-batch actor
-(its latest where it has none) with numpy inference and no exploration noise::
+(where it has none, the one its run delivers: ``training.deliver``) with numpy inference and no exploration noise::
 
     policy = LearnedPolicy.from_checkpoint(mission, "runs/t/checkpoint.pt")
     action = policy.act(obs)  # (N, 2)
@@ -66,7 +66,7 @@ def load_training_checkpoint(path: Path) -> dict:
 
 class LearnedPolicy:
     """A trained actor flying in the control loop (numpy inference, no exploration noise): the
-    checkpoint's best-batch actor when it has one, else its latest."""
+    checkpoint's best-batch actor when it has one, else the one its run delivers."""
 
     def __init__(self, mission: Mission, actor: Any) -> None:
         self.mission = mission
