@@ -83,6 +83,8 @@ def run_seed(mission, arm: str, episodes: int, seed: int, n_eval: int, out: Path
     ours_s = time.perf_counter() - t0
     chain_mission = arm_mission(trainer.base, arm, trainer.cbf_path if arm != "rl" else None)
     starts = trainer.eval_starts(trainer._chain(), n_eval)
+    # The online actor's latest weights, as stable-baselines3's are judged (not the target actor
+    # a flightlab run delivers: training.deliver); the training itself does not depend on it.
     actor = trainer.agent.inference_actor()
     ours = evaluate(chain_mission, lambda o: actor(o[None])[0], starts)
 
