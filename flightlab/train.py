@@ -35,10 +35,9 @@ import numpy as np
 import torch
 
 from drivers import create_vec_sim
-from flightlab import cbf, signals
+from flightlab import cbf, signals, train_checkpoint
 from flightlab.demos import record_demos
 from flightlab.errors import ConfigError, DataError
-from flightlab.learned_policy import CHECKPOINT_VERSION, load_training_checkpoint, torch_save_atomic
 from flightlab.mission import Episodes, Mission
 from flightlab.records import load_records, write_json_atomic
 from flightlab.rollout import BatchRollout, Step, goto_success
@@ -180,102 +179,19 @@ class Trainer:
         path = cbf_path or self.cbf_path
         return build_chain(arm_mission(self.base, self.arm, path if self.arm != "rl" else None))
 
-    # -- checkpoints -----------------------------------------------------------------------------
+    # -- checkpoints (flightlab/train_checkpoint.py) ----------------------------------------------
     def save(self) -> None:
         """Write ``checkpoint.pt`` atomically (actor, critics, targets, optimisers, replay, counters,
         random state; the CBF lives beside it in ``cbf.pt``, also written atomically)."""
-        torch_save_atomic(
-            {
-                "format_version": CHECKPOINT_VERSION,
-                "mission": self.base.to_data(),
-                "arm": self.arm,
-                "seed": self.seed,
-                "td3": self.agent.state_dict(),
-                "buffer": self.buffer.state_dict(),
-                "rng": self.rng.bit_generator.state,
-                "torch_rng": torch.get_rng_state(),
-                "total_steps": self.total_steps,
-                "batches": self.batches,
-                "refits": self.refits,
-                "n_episodes": len(self.episodes),
-                "wall_s": self.wall_s,
-                "cpu_s": self.cpu_s,
-                "obs_dim": self.n_obs,
-                "act_dim": self.n_act,
-                "demo_transitions": self.demo_transitions,
-                "best_actor": self.best_actor,
-                "best_score": list(self.best_score),
-                "n_evals": len(self.evals),
-                "goto_rate": self.goto_rate,
-                "window_states": None
-                if self.window is None or not len(self.window)
-                else torch.from_numpy(self.window.states.copy()),
-                "window_actions": None
-                if self.window is None or not len(self.window)
-                else torch.from_numpy(self.window.actions.copy()),
-            },
-            self.out_dir / "checkpoint.pt",
-        )
+        train_checkpoint.save(self)
 
     def load(self) -> None:
         """Resume from ``checkpoint.pt`` and the episodes it had recorded."""
-        path = self.out_dir / "checkpoint.pt"
-        d = load_training_checkpoint(path)
-        if d.get("arm") != self.arm or d.get("seed") != self.seed:
-            raise ConfigError(
-                "--resume",
-                f"{path} is arm {d.get('arm')} seed {d.get('seed')}; "
-                f"asked arm {self.arm} seed {self.seed}",
-            )
-        shape = (int(d["obs_dim"]), int(d["act_dim"]), tuple(d["mission"]["td3"]["hidden"]))
-        if shape != (self.n_obs, self.n_act, tuple(self.cfg.hidden)):
-            raise ConfigError(
-                "--resume",
-                f"{path} was trained on another mission shape or network size; resume with "
-                "the mission it was started with",
-            )
-        episodes_file = self.out_dir / "episodes.jsonl"
-        if not episodes_file.is_file():
-            raise DataError(f"{episodes_file}: missing; the run directory is incomplete")
-        self.restore_learner(d, path)
-        self.demo_transitions = int(d.get("demo_transitions", 0))
-        if (self.cfg.demo_bc > 0) != (self.buffer.protected > 0):
-            raise ConfigError(
-                "td3.demo_bc",
-                f"is {self.cfg.demo_bc}, but {path} was trained with it "
-                f"{'on' if self.buffer.protected else 'off'} (the demonstrations are kept in the "
-                "replay only when it is on from the start); resume with the run's own setting",
-            )
-        self.best_actor = d.get("best_actor")
-        self.goto_rate = d.get("goto_rate")
-        self.best_score = tuple(d.get("best_score", (-1.0, -float("inf"))))  # type: ignore[assignment]
-        if d.get("window_states") is not None:
-            self.window_init = (d["window_states"].numpy(), d["window_actions"].numpy())
-        lines = episodes_file.read_text().splitlines()
-        self.episodes = [json.loads(x) for x in lines[: int(d["n_episodes"])]]
-        evals_file = self.out_dir / "evals.jsonl"
-        lines = evals_file.read_text().splitlines() if evals_file.is_file() else []
-        self.evals = [json.loads(x) for x in lines[: int(d.get("n_evals", 0))]]
-        self._rewrite_episodes()
+        train_checkpoint.load(self)
 
     def restore_learner(self, d: dict, source: Path) -> None:
         """Networks, optimisers, replay, random state and counters from a loaded checkpoint."""
-        try:
-            self.agent.load_state_dict(d["td3"])
-            self.buffer.load_state_dict(d["buffer"])
-        except (RuntimeError, ValueError, KeyError) as err:
-            raise DataError(f"{source}: does not fit this mission's learner ({err})") from None
-        self.rng.bit_generator.state = d["rng"]
-        torch.set_rng_state(d["torch_rng"])
-        self.total_steps, self.batches = int(d["total_steps"]), int(d["batches"])
-        self.refits, self.wall_s = int(d["refits"]), float(d["wall_s"])
-        self.cpu_s = float(d.get("cpu_s", 0.0))
-
-    def _rewrite_episodes(self) -> None:
-        for name, rows in (("episodes.jsonl", self.episodes), ("evals.jsonl", self.evals)):
-            tmp = self.out_dir / f".{name}.tmp"
-            tmp.write_text("".join(json.dumps(e) + "\n" for e in rows))
-            os.replace(tmp, self.out_dir / name)
+        train_checkpoint.restore_learner(self, d, source)
 
     # -- flying a batch ----------------------------------------------------------------------------
     def fly_episodes(
