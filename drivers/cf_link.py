@@ -165,17 +165,22 @@ class Fleet:
         """Open every link at once and wait for all (TOCs, parameter values); then set the
         parameters, wait for the estimators to settle and start the telemetry log block.
         Raises :class:`~flightlab.errors.PlantError` naming the URI and the stage it stalled in."""
-        for link in self.links:
-            link.cf.open_link(link.uri)  # asynchronous: the set-up runs in cflib's threads
-        timeout = self.cfg.connect_timeout_s
-        self.wait(lambda: all(lk.full.is_set() or lk.failed.is_set() for lk in self.links), timeout)
-        problems = [self._connect_problem(lk, timeout) for lk in self.links]
-        problems = [p for p in problems if p]
+        problems = [p for p in self.open_links().values() if p]
         if problems:
             raise PlantError("; ".join(problems))
         self._set_params()
         self._wait_for_estimators()
         self._start_telemetry()
+
+    def open_links(self) -> dict[int, str]:
+        """Open every link at once and wait until each finished cflib's set-up (TOCs,
+        parameter values) or failed, up to ``crazyflie.connect_timeout_s``: per link index, ""
+        or what went wrong and what to check."""
+        for link in self.links:
+            link.cf.open_link(link.uri)  # asynchronous: the set-up runs in cflib's threads
+        timeout = self.cfg.connect_timeout_s
+        self.wait(lambda: all(lk.full.is_set() or lk.failed.is_set() for lk in self.links), timeout)
+        return {lk.index: self._connect_problem(lk, timeout) for lk in self.links}
 
     def _on_failed(self, link: Link, message: str) -> None:
         # cflib's message spans lines (a summary, maybe "Exception:...", a traceback): keep the

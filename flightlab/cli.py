@@ -46,7 +46,8 @@ if TYPE_CHECKING:
 EPILOG = (
     "exit codes: 0 completed, 1 internal error, 2 bad input, 3 completed with safety "
     "violations, 4 aborted (vehicles brought to a safe state), 5 completed with a deadlock "
-    "(an episode ended with the agents stuck short of their goals), 130 interrupted (Ctrl-C), "
+    "(an episode ended with the agents stuck short of their goals), 6 not cleared by the "
+    "pre-flight checklist, 130 interrupted (Ctrl-C), "
     "143 SIGTERM, 129 SIGHUP (landed; a second signal stops the motors), 141 output pipe "
     "closed early"
 )
@@ -91,6 +92,16 @@ def _positive_float(text: str) -> float:
     if value <= 0.0:
         raise argparse.ArgumentTypeError(f"must be above 0, got {short_repr(text)}")
     return value
+
+
+def _offset(text: str) -> tuple[float, float]:
+    try:
+        dx, dy = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not DX,DY in metres, like 0.5,0") from None
+    if not all(abs(v) < 100.0 for v in (dx, dy)):
+        raise argparse.ArgumentTypeError(f"{text!r}: each offset must be under 100 m")
+    return dx, dy
 
 
 def _port(text: str) -> int:
@@ -235,9 +246,9 @@ def cmd_fly(args: argparse.Namespace) -> int:
     clock = MonotonicClock()
     policy_name = args.policy or mission.policy.type
     policy = make_policy(mission, policy_name)
-    plant = create_plant(
-        args.backend, mission, clock=clock, mocap=args.mocap, **_backend_options(args)
-    )
+    options = _backend_options(args)
+    plant = create_plant(args.backend, mission, clock=clock, mocap=args.mocap, **options)
+    preflight = _preflight(args, mission, plant)  # NotCleared before anything is written
     from safety.chain import build_chain
 
     chain = build_chain(mission)  # loads learned checkpoints: fails before anything is written
@@ -277,6 +288,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
             pacing="realtime" if realtime else "lockstep",
             progress=progress,
             telemetry=telemetry,
+            preflight=preflight,
         )
     _print_summary(result.summary, run_dir)
     if telemetry.path is not None:
@@ -290,6 +302,80 @@ def cmd_fly(args: argparse.Namespace) -> int:
     if result.summary["deadlocks"] > 0:
         return errors.EXIT_DEADLOCK
     return errors.EXIT_OK
+
+
+def _preflight(args: argparse.Namespace, mission: Mission, plant: object) -> dict | None:
+    """For ``--backend crazyflie``: the passing checklist that clears this flight (or the
+    recorded ``--skip-checklist``); :class:`~flightlab.errors.NotCleared` if there is none."""
+    if args.backend != "crazyflie":
+        return None
+    if args.skip_checklist:
+        return {
+            "checklist": None,
+            "skipped": True,
+            "message": "--skip-checklist: flown without a pre-flight checklist",
+        }
+    from flightlab.checklist.run import find_passing
+    from flightlab.settings.checklist import load_checklist_config
+
+    cfg = load_checklist_config(mission.crazyflie.checklist)
+    uris = [lk.uri for lk in plant.links]  # type: ignore[attr-defined]
+    path, why = find_passing(Path(args.runs_dir), mission, uris, cfg.valid_for_min)
+    if path is None:
+        raise errors.NotCleared(
+            f"take-off refused: {why}; run flightlab checklist {args.mission} --backend "
+            "crazyflie with the same vehicles and options (--uri, --chain, --episodes, --seed), "
+            "or pass --skip-checklist"
+        )
+    return {
+        "checklist": str(path),
+        "skipped": False,
+        "message": f"cleared by the checklist {path}",
+    }
+
+
+def cmd_checklist(args: argparse.Namespace) -> int:
+    """Run the pre-flight checklist; 0 if it passed, 6 (not cleared) if not."""
+    from flightlab.checklist.run import run_checklist
+    from flightlab.settings.checklist import load_checklist_config
+
+    mission = _load_mission(args.mission, _overrides(args))
+    cfg = load_checklist_config(args.checklist or mission.crazyflie.checklist)
+    uris: list[str] = []
+    if args.backend == "crazyflie":
+        from drivers.crazyflie import CrazyfliePlant
+
+        given = _backend_options(args).get("uris")
+        uris = [lk.uri for lk in CrazyfliePlant.from_mission(mission, uris=given).links]  # type: ignore[arg-type]
+    elif args.uri:
+        _backend_options(args)  # the error for --uri off the crazyflie backend
+    if args.mocap and args.backend != "crazyflie":
+        raise ConfigError("--mocap", "the checklist checks motion capture for --backend crazyflie")
+    if args.run_dir:
+        run_dir = claim_run_dir(Path(args.run_dir), mission.to_data())
+    else:
+        run_dir = make_run_dir(Path(args.runs_dir), f"{mission.name}-checklist")
+
+    def ask(question: str) -> bool:
+        print(f"  confirm: {question}? [y/N] ", end="", flush=True)
+        answer = sys.stdin.readline()
+        return answer.strip().lower() in ("y", "yes")
+
+    interactive = sys.stdin is not None and sys.stdin.isatty()
+    report = run_checklist(
+        mission,
+        args.backend,
+        run_dir,
+        cfg=cfg,
+        uris=uris,
+        mocap=args.mocap,
+        policy=args.policy,
+        confirm=ask if interactive else None,
+        assume_yes=args.yes,
+    )
+    print(report.table())
+    print(f"  report: {run_dir / 'checklist.json'}")
+    return errors.EXIT_OK if report.passed else errors.EXIT_NOT_CLEARED
 
 
 def _backend_options(args: argparse.Namespace) -> dict[str, object]:
@@ -332,6 +418,7 @@ def cmd_vcf(args: argparse.Namespace) -> int:
             silent_at_s=args.silent_at,
             lock_at_s=args.lock_at,
             mute=args.mute,
+            locked=args.locked,
             no_positioning=args.no_positioning,
             estimate_drift_m_s=args.estimate_drift,
             battery_start_v=args.battery_start,
@@ -340,6 +427,14 @@ def cmd_vcf(args: argparse.Namespace) -> int:
         )
     except ValueError as err:
         raise ConfigError("vcf", str(err)) from None
+    if args.start_offset is not None:
+        if args.fault_agent is None:
+            raise ConfigError("--start-offset", "needs --fault-agent: the vehicle to move")
+        starts = (
+            [tuple(s) for s in starts] if starts else [(0.0, 0.5 * k, 0.0) for k in range(count)]
+        )
+        x, y, yaw = starts[args.fault_agent]
+        starts[args.fault_agent] = (x + args.start_offset[0], y + args.start_offset[1], yaw)
     vehicles = vcf.vehicles_for(
         count,
         starts,
@@ -675,7 +770,33 @@ def build_parser() -> argparse.ArgumentParser:
         help="positions from motion capture over zenoh (crazyflie: forwarded to the vehicles; "
         "sim: the sim's truth published and read back), e.g. zenoh:tcp/127.0.0.1:7447",
     )
+    fly.add_argument(
+        "--skip-checklist",
+        action="store_true",
+        help="crazyflie: take off without a passing pre-flight checklist (recorded in the run)",
+    )
     fly.set_defaults(func=cmd_fly)
+
+    cl = sub.add_parser(
+        "checklist",
+        help="the pre-flight checklist: every check measured, one report, exit 0 if it passed",
+        epilog=EPILOG,
+    )
+    cl.add_argument("mission", help="mission YAML file")
+    cl.add_argument("--backend", default="sim", choices=backend_names(), help="plant backend")
+    cl.add_argument("--uri", help="crazyflie: vehicle URIs, comma-separated, in agent order")
+    cl.add_argument("--mocap", metavar="zenoh[:ENDPOINT]", help="crazyflie: check the mocap too")
+    cl.add_argument("--policy", help="the policy the flight will fly (a checkpoint.pt or a name)")
+    cl.add_argument("--chain", choices=CHAIN_VARIANTS, help="as flightlab fly --chain")
+    cl.add_argument("--episodes", type=_positive_int, help="as flightlab fly --episodes")
+    cl.add_argument("--seed", type=_seed, help="as flightlab fly --seed")
+    cl.add_argument(
+        "--checklist", help="thresholds file (default: the mission's crazyflie.checklist)"
+    )
+    cl.add_argument("--yes", action="store_true", help="answer the operator's confirmations yes")
+    cl.add_argument("--runs-dir", default="runs", help="parent of new run directories")
+    cl.add_argument("--run-dir", help="exact run directory (must be new or empty)")
+    cl.set_defaults(func=cmd_checklist)
 
     replay = sub.add_parser(
         "replay", help="rebuild a flight's Rerun recording from its records", epilog=EPILOG
@@ -707,6 +828,13 @@ def build_parser() -> argparse.ArgumentParser:
     vcf_p.add_argument("--silent-at", type=_nonneg_float, help="stop answering S s after take-off")
     vcf_p.add_argument("--lock-at", type=_nonneg_float, help="lock (crash) S s after take-off")
     vcf_p.add_argument("--mute", action="store_true", help="never answer (a silent peer)")
+    vcf_p.add_argument("--locked", action="store_true", help="supervisor locked from power-on")
+    vcf_p.add_argument(
+        "--start-offset",
+        type=_offset,
+        metavar="DX,DY",
+        help="place the --fault-agent vehicle this far from its start, m",
+    )
     vcf_p.add_argument(
         "--no-positioning", action="store_true", help="the position estimate never settles"
     )

@@ -21,6 +21,9 @@ EXIT_ABORTED = 4
 #: deadlock: the agents stopped short of their goals while the safety chain kept rewriting their
 #: proposals (``watchdog.deadlock_window_s``; the events name the agents).
 EXIT_DEADLOCK = 5
+#: Not cleared to fly: ``flightlab checklist`` found a failing check, or ``flightlab fly
+#: --backend crazyflie`` found no passing checklist of the mission and vehicles (nothing spun).
+EXIT_NOT_CLEARED = 6
 #: The operator interrupted the flight (Ctrl-C); every vehicle was landed or stopped.
 EXIT_INTERRUPTED = 130
 #: SIGTERM (a service manager, ``docker stop``, a CI timeout) ended the command as Ctrl-C would:
@@ -76,3 +79,10 @@ class WatchdogTrip(FlightlabError):
     """An unrecoverable watchdog trip ended the flight."""
 
     exit_code = EXIT_ABORTED
+
+
+class NotCleared(FlightlabError):
+    """The pre-flight checklist has not cleared this flight (the message says which check or
+    which checklist run is missing, and how to clear it)."""
+
+    exit_code = EXIT_NOT_CLEARED

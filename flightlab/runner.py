@@ -38,11 +38,14 @@ def run_flight(
     progress: ProgressFn | None = None,
     starts: StartsFn | None = None,
     telemetry: FlightTelemetry | None = None,
+    preflight: dict | None = None,
 ) -> FlightResult:
     """Fly ``mission`` on ``plant`` and leave ``mission.json``, records and ``summary.json``.
 
     ``telemetry`` (default: none) is shown every tick; the caller opens and closes it
-    (:func:`flightlab.telemetry.open_flight_telemetry`).
+    (:func:`flightlab.telemetry.open_flight_telemetry`). ``preflight`` (the checklist that
+    cleared the flight, or that it was skipped) goes into the records' meta, an event and the
+    summary.
     """
     clock = clock or MonotonicClock()
     chain = chain or build_chain(mission)
@@ -58,7 +61,18 @@ def run_flight(
         "started": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         "argv": sys.argv[1:],
     }
+    if preflight is not None:
+        meta["preflight"] = preflight
     recorder = FlightRecorder(run_dir, meta, chain.names, mission.telemetry.commit_every_s)
+    if preflight is not None:
+        recorder.event(
+            episode=0,
+            t_s=0.0,
+            kind="preflight",
+            response="none",
+            agent=None,
+            message=preflight["message"],
+        )
     loop = ControlLoop(
         mission,
         plant,
@@ -73,7 +87,8 @@ def run_flight(
         telemetry=telemetry,
     )
     try:
-        result = loop.run(backend=backend, policy=policy_name, run_dir=str(run_dir))
+        extra = {} if preflight is None else {"preflight": preflight}
+        result = loop.run(backend=backend, policy=policy_name, run_dir=str(run_dir), **extra)
     except BaseException as err:
         # A bug escaped the loop (the vehicles were already brought down by the flight scope):
         # the summary still records what was flown.
@@ -84,6 +99,7 @@ def run_flight(
             policy=policy_name,
             run_dir=str(run_dir),
             plant=plant.stats(),
+            **({} if preflight is None else {"preflight": preflight}),
         )
         write_json_atomic(run_dir / "summary.json", summary)
         raise

@@ -76,7 +76,7 @@ def write_mission(tmp_path, name="connectivity", crazyflie=None, **changes):
 def fly(path, tmp_path, uris, *extra, name="run"):
     run_dir = tmp_path / name
     argv = ["fly", str(path), "--backend", "crazyflie", "--uri", ",".join(uris)]
-    code = main([*argv, "--run-dir", str(run_dir), "--quiet", *extra])
+    code = main([*argv, "--run-dir", str(run_dir), "--quiet", "--skip-checklist", *extra])
     return code, run_dir
 
 
@@ -215,7 +215,7 @@ def test_obstacles_end_to_end_matches_the_sim(tmp_path):
     s = summary(run_dir)
     assert s["backend"] == "crazyflie" and s["outcome"] == "completed" and s["success_rate"] == 1.0
     kinds = [e["kind"] for e in events(run_dir)]
-    assert kinds[0] == "takeoff" and kinds[-1] == "landing", kinds
+    assert kinds[:2] == ["preflight", "takeoff"] and kinds[-1] == "landing", kinds
     for snap in snaps:  # flown, landed, disarmed by the plant, not locked
         assert snap["state"] is SupervisorState.PREFLIGHT and not snap["armed"]
         assert snap["pose"][2] < 0.05 and not snap["motors_running"]
@@ -500,6 +500,7 @@ def test_sigint_twice_stops_the_motors(tmp_path):
     env = {**os.environ, "HOME": str(tmp_path / "home")}
     argv = [sys.executable, "-m", "flightlab.cli", "fly", str(path), "--backend", "crazyflie"]
     argv += ["--uri", ",".join(server.uris), "--run-dir", str(tmp_path / "run"), "--quiet"]
+    argv += ["--skip-checklist"]
     try:
         proc = subprocess.Popen(argv, cwd=ROOT, env=env, stdout=subprocess.PIPE, text=True)
         deadline = time.monotonic() + 30
@@ -526,6 +527,7 @@ def fly_as_a_service(tmp_path, server, path):
     no terminal), once vehicle 0 is flying."""
     argv = [sys.executable, "-m", "flightlab.cli", "fly", str(path), "--backend", "crazyflie"]
     argv += ["--uri", ",".join(server.uris), "--run-dir", str(tmp_path / "run"), "--quiet"]
+    argv += ["--skip-checklist"]
     env = {**os.environ, "HOME": str(tmp_path / "home")}
     proc = subprocess.Popen(
         argv,

@@ -85,6 +85,7 @@ def fly_mocap(path, tmp_path, world, *extra, name="run"):
     run_dir = tmp_path / name
     argv = ["fly", str(path), "--backend", "crazyflie", "--uri", ",".join(world.server.uris)]
     argv += ["--mocap", f"zenoh:{world.mocap_ep}", "--run-dir", str(run_dir), "--quiet"]
+    argv += ["--skip-checklist"]
     return main([*argv, "--rerun", "off", *extra]), run_dir
 
 
@@ -140,7 +141,8 @@ def test_three_processes_fly_the_obstacles_mission_on_mocap_and_match_the_sim(tm
         run_dir = tmp_path / "run"
         fly = subprocess.run(
             [*cli, "fly", str(path), "--backend", "crazyflie", "--uri", uris, "--mocap",
-             f"zenoh:{mocap}", "--run-dir", str(run_dir), "--quiet", "--rerun", "off"],
+             f"zenoh:{mocap}", "--run-dir", str(run_dir), "--quiet", "--rerun", "off",
+             "--skip-checklist"],
             capture_output=True, text=True, env={**ENV, "HOME": str(tmp_path / "home")},
             timeout=120,
         )  # fmt: skip

@@ -136,11 +136,15 @@ def test_landing_after_streaming_needs_notify_setpoint_stop():
     d = Drive()
     d.airborne()
     d.to(d.t + 0.5, every=hover(0.1, 0.0, 0.0, 0.5))
-    d.send(land(1.0))  # without notify-setpoint-stop: the streamed setpoint keeps priority
-    d.to(d.t + 1.5)
-    assert d.v.pose[2] == pytest.approx(0.5) and d.v.state is S.LEVEL_OUT
-    d.to(d.t + 0.6)
-    assert d.v.state is S.LOCKED
+    d.send(land(1.0))  # without notify-setpoint-stop: the streamed setpoint keeps priority ...
+    d.to(d.t + 0.45)
+    assert d.v.pose[2] == pytest.approx(0.5)  # ... so the land waits
+    # commander.c: 0.5 s after the last setpoint it loses its priority (the vehicle levels
+    # out), and the high-level commander's land, planned when it arrived, takes over.
+    d.to(d.t + 0.1)
+    assert d.v.state is S.LEVEL_OUT or d.v.pose[2] < 0.5
+    d.to(d.t + 1.0)
+    assert d.v.pose[2] == 0.0 and d.v.state is not S.LOCKED
 
     d = Drive()
     d.airborne()

@@ -34,8 +34,9 @@ Firmware behaviour modelled (after the firmware's supervisor and commander): the
 states (pre-flight, ready to fly = armed, flying, warning level-out, landed, locked); the setpoint
 watchdog (a flying vehicle whose setpoint is older than 0.5 s levels out, older than 2 s locks its
 motors until a reboot); setpoint priorities (a streamed setpoint overrides the high-level
-commander and disables it; ``notify_setpoint_stop`` relaxes the priority and ages the last
-setpoint so that it expires after ``remain_valid_ms``, so a high-level land must follow at once);
+commander and disables it until it is 0.5 s old, when the commander drops its priority;
+``notify_setpoint_stop`` relaxes the priority at once and ages the last setpoint so that it
+expires after ``remain_valid_ms``, so a high-level land must follow at once);
 disarming while the supervisor still counts the vehicle as flying (2 s after the motors went to
 idle) locks it; an emergency stop, or a keepalive that stops after it was started (1 s), locks
 until a reboot; the battery drains while the motors run.
@@ -49,7 +50,8 @@ their timestamps. High-level trajectories are smooth straight-line moves tracked
 Fault knobs (:class:`VcfFaults`, times in seconds after the vehicle first took off): packet loss on
 the high-rate streams, one-way latency, dying (power off: silence, motors off, socket closed),
 stopping answering (the downlink goes silent, the vehicle still obeys), a lock (as after a crash),
-a silent peer (never answers), no positioning system, and the battery.
+a silent peer (never answers), a supervisor locked from power-on, no positioning system, and the
+battery.
 
 Use in a test (ports are always picked by the OS)::
 

@@ -20,6 +20,7 @@ Example::
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
 from collections.abc import Callable, Sequence
@@ -91,6 +92,9 @@ class VcfFaults:
     lock_at_s: float | None = None
     #: Never answer anything (a bound but silent peer).
     mute: bool = False
+    #: The supervisor is locked from power-on (as after a crash or an emergency stop that the
+    #: vehicle was not rebooted from): it refuses to arm.
+    locked: bool = False
     #: No positioning system: the estimator's position variance grows without bound.
     no_positioning: bool = False
     #: While the motors run, the on-board position estimate drifts along +x at this speed, m/s,
@@ -185,8 +189,8 @@ class Firmware:
         self._z = 0.0
         self._t_ref = now
         self._motion: tuple = ("rest",)
-        self._state = SupervisorState.PREFLIGHT
-        self._armed = self.auto_arm
+        self._state = SupervisorState.LOCKED if self.faults.locked else SupervisorState.PREFLIGHT
+        self._armed = self.auto_arm and not self.faults.locked
         self._tumbled = False
         self._crashed = False
         self._estop = False
@@ -447,6 +451,10 @@ class Firmware:
         if self._hl_mode != "disabled" and self._sp.priority <= _PRIO_HL and self._hl is not None:
             self._sp = _Setpoint("hl", (), now, _PRIO_HL)
         age = now - self._sp.stamp_s
+        if age > WDT_LEVEL_OUT_S and self._sp.priority > _PRIO_DISABLE:
+            # commander.c: a setpoint older than COMMANDER_WDT_TIMEOUT_STABILIZE loses its
+            # priority, so the high-level commander's next command counts again.
+            self._sp = dataclasses.replace(self._sp, priority=_PRIO_DISABLE)
         warn = age > WDT_LEVEL_OUT_S
         timeout = age > WDT_SHUTDOWN_S
         keepalive_lost = (

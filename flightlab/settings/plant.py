@@ -93,6 +93,9 @@ class CrazyflieConfig:
     estop_watchdog: bool = False
     #: Extra parameters set after connecting: a list of ``[group.name, value]``.
     params: tuple[tuple[str, float], ...] = ()
+    #: The pre-flight checklist's thresholds (``flightlab checklist``), a YAML file relative to
+    #: the working directory; null: the defaults (``checklists/default.yaml``).
+    checklist: str | None = spec(None, max_len=500)
 
     def __post_init__(self) -> None:
         if self.log_period_ms % 10:
