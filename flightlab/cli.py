@@ -337,18 +337,19 @@ def cmd_vcf(args: argparse.Namespace) -> int:
             battery_start_v=args.battery_start,
             battery_drain_v_per_s=args.battery_drain,
             seed=args.seed,
+            missing_log=tuple(v.strip() for v in (args.no_log or "").split(",") if v.strip()),
+        )
+        vehicles = vcf.vehicles_for(
+            count,
+            starts,
+            names,
+            faults,
+            args.fault_agent,
+            protocol_version=args.protocol_version,
+            auto_arm=args.auto_arm,
         )
     except ValueError as err:
         raise ConfigError("vcf", str(err)) from None
-    vehicles = vcf.vehicles_for(
-        count,
-        starts,
-        names,
-        faults,
-        args.fault_agent,
-        protocol_version=args.protocol_version,
-        auto_arm=args.auto_arm,
-    )
     try:
         server = vcf.VcfServer(vehicles, host=args.host, port=args.port)
         server.start()
@@ -724,6 +725,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--battery-drain", type=_nonneg_float, default=0.001, help="drain in flight, V/s (0.001)"
     )
     vcf_p.add_argument("--seed", type=_seed, default=0, help="seed of the loss draws (0)")
+    vcf_p.add_argument(
+        "--no-log",
+        metavar="VARS",
+        help="a firmware build without these log groups or variables, comma-separated "
+        "(pm.vbat,kalman)",
+    )
     vcf_p.add_argument(
         "--truth",
         metavar="zenoh[:ENDPOINT]",

@@ -13,10 +13,12 @@ CRTP port (channel)    behaviour
 =====================  ========================================================================
 link 15 (0, 1, 3)      echo (cflib's 100 ms pings), source (the "Bitcraze Crazyflie" banner that
                        makes cflib ask for the protocol version), null packets (scan probes)
-platform 13 (0, 1)     protocol version (12 by default: supervisor port, v2 TOCs), legacy arming
+platform 13 (0, 1)     protocol version (12 by default: supervisor port, v2 TOCs), the legacy
+                       arming and crash-recovery requests (answered ``[command, success]``)
 log 5 (0, 1, 2)        TOC v2 (info, items), reset, block create/append (v2), start/stop/delete;
                        blocks stream on channel 2 at their requested periods (10 ms units);
-                       the Kalman variances converge within ~0.1 s of an estimator reset
+                       the Kalman variances converge within ~0.1 s of an estimator reset; a build
+                       may lack groups or variables (``VcfFaults.missing_log``)
 param 2 (0, 1, 2)      TOC v2, reads, writes (echoed back, as the firmware does)
 mem 4 (0)              zero memories
 commander 3            legacy roll/pitch/yawrate/thrust: thrust 0 stops the motors (cflib's
@@ -26,6 +28,7 @@ generic 7 (0, 1)       stop, hover (body vx/vy, yaw rate deg/s, z), world veloci
                        notify-setpoint-stop on the meta channel
 high-level 8 (0)       take-off, land (``*_2`` layouts), go-to (both layouts), stop, group mask
 supervisor 9 (0, 1)    state bitfield, arming, crash recovery, emergency stop and its keepalive
+                       (protocol version 12 on; older firmware has no supervisor port)
 localization 6 (0, 1)  external position and pose (kept, logged as ``locSrv.*``), the legacy
                        emergency stop and keepalive of protocol versions below 12
 =====================  ========================================================================
@@ -37,8 +40,13 @@ motors until a reboot); setpoint priorities (a streamed setpoint overrides the h
 commander and disables it; ``notify_setpoint_stop`` relaxes the priority and ages the last
 setpoint so that it expires after ``remain_valid_ms``, so a high-level land must follow at once);
 disarming while the supervisor still counts the vehicle as flying (2 s after the motors went to
-idle) locks it; an emergency stop, or a keepalive that stops after it was started (1 s), locks
-until a reboot; the battery drains while the motors run.
+idle) locks it; a landed vehicle's supervisor resets and disarms it, and an auto-arming one takes a
+disarm request and arms itself again at its next pass (it stays armed); the high-level commander
+stops the motors when its landing ends or on its stop; an emergency stop, or a keepalive that
+stops after it was started (1 s), locks until a reboot; the battery drains while the motors run.
+Each vehicle records when, at what height and vertical speed and by what its motors last stopped
+(``motor_stop``: a stop in the air is a fall) and the one-shot commands it received
+(``received``), both in :meth:`VcfServer.snapshot`.
 
 Motion integrates the same unicycle model as the simulated plant
 (:func:`flightlab.dynamics.step_reference`, the exact arc): a hover setpoint ``(vx, 0, yaw rate,
@@ -49,7 +57,8 @@ their timestamps. High-level trajectories are smooth straight-line moves tracked
 Fault knobs (:class:`VcfFaults`, times in seconds after the vehicle first took off): packet loss on
 the high-rate streams, one-way latency, dying (power off: silence, motors off, socket closed),
 stopping answering (the downlink goes silent, the vehicle still obeys), a lock (as after a crash),
-a silent peer (never answers), no positioning system, and the battery.
+a silent peer (never answers), no positioning system, the battery, and log variables the build
+lacks.
 
 Use in a test (ports are always picked by the OS)::
 

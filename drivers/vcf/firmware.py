@@ -20,8 +20,10 @@ Example::
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import math
+import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -46,6 +48,9 @@ ESTIMATOR_TAU_S = 0.02
 EXT_POSE_GAIN = 0.5
 #: Gravity, m/s^2 (a vehicle whose motors stop in the air falls).
 GRAVITY = 9.81
+#: What ``motor.m1..m4`` log while the motors run (the PWM ratio of a hover, roughly: the vcf has
+#: no thrust model), and 0 when they are off.
+HOVER_MOTOR_RATIO = 40000
 #: The banner of the link service's source channel (cflib asks for the protocol version on it).
 
 
@@ -101,12 +106,39 @@ class VcfFaults:
     battery_drain_v_per_s: float = 0.001
     #: Seed of the loss draws.
     seed: int = 0
+    #: Log groups (``"pm"``) or variables (``"pm.vbat"``) this firmware build does not have: they
+    #: are left out of its log TOC (the firmware's SITL build has no ``pm`` group, for example).
+    missing_log: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.loss < 1.0:
             raise ValueError(f"loss must be in [0, 1), got {self.loss}")
         if self.latency_s < 0.0:
             raise ValueError(f"latency_s must be >= 0, got {self.latency_s}")
+        self.missing_log = tuple(self.missing_log)
+        for entry in self.missing_log:
+            if not isinstance(entry, str) or not re.fullmatch(r"\w+(\.\w+)?", entry):
+                raise ValueError(
+                    f"missing_log: {entry!r} is not a log group or group.name (pm, pm.vbat)"
+                )
+
+    def logs(self, group: str, name: str) -> bool:
+        """Whether this build has log variable ``group.name`` (see ``missing_log``)."""
+        return group not in self.missing_log and f"{group}.{name}" not in self.missing_log
+
+
+@dataclass(frozen=True)
+class MotorStop:
+    """The last time a vehicle's motors stopped: when (s, its owner's clock), the true height
+    (m) and vertical speed (m/s, negative downwards) at that instant, and what stopped them
+    (``"high-level landing finished"``, ``"high-level stop"``, ``"stop setpoint"``,
+    ``"zero-thrust setpoint"`` (what cflib's ``close_link`` sends), ``"supervisor: locked"``,
+    ``"power off"``, ...). Stopped in the air, the vehicle falls from ``z_m``."""
+
+    t_s: float
+    z_m: float
+    vz_m_s: float
+    cause: str
 
 
 @dataclass(frozen=True)
@@ -117,6 +149,7 @@ class _Setpoint:
     values: tuple[float, ...] = ()
     stamp_s: float = -math.inf
     priority: int = _PRIO_DISABLE
+    source: str = ""  # what sent a "null" setpoint: the motors' stop cause
 
 
 @dataclass
@@ -143,6 +176,13 @@ class _Trajectory:
             z0 + s * (z1 - z0),
             float(dynamics.wrap_angle(yaw0 + s * dyaw)),
         )
+
+    def vz(self, t_s: float) -> float:
+        """The vertical speed at ``t_s``, m/s (the time profile's derivative; 0 outside it)."""
+        tau = (t_s - self.t0_s) / self.duration_s if self.duration_s > 0.0 else 1.0
+        if not 0.0 < tau < 1.0:
+            return 0.0
+        return (self.end[2] - self.start[2]) * 6.0 * tau * (1.0 - tau) / self.duration_s
 
     def finished(self, t_s: float) -> bool:
         return t_s >= self.t0_s + self.duration_s
@@ -183,8 +223,11 @@ class Firmware:
         x, y, yaw = self.start_pose
         self._pose = [x, y, float(dynamics.wrap_angle(yaw))]
         self._z = 0.0
+        self._vz = 0.0  # vertical speed at the last update, m/s
         self._t_ref = now
         self._motion: tuple = ("rest",)
+        #: When, where and why the motors last stopped (None: they have not run since power-on).
+        self.motor_stop: MotorStop | None = None
         self._state = SupervisorState.PREFLIGHT
         self._armed = self.auto_arm
         self._tumbled = False
@@ -239,8 +282,19 @@ class Firmware:
             ("locSrv", "qy", 7, lambda: s._ext_pose[4]),
             ("locSrv", "qz", 7, lambda: s._ext_pose[5]),
             ("locSrv", "qw", 7, lambda: s._ext_pose[6]),
+            # the legacy arming flag (firmware before supervisor.info), the Kalman filter's own
+            # position, the attitude's yaw (degrees) and the motors' PWM ratios
+            ("sys", "armed", 4, lambda: float(s._armed)),
+            ("kalman", "stateX", 7, lambda: s._pose[0] + s._est_err[0]),
+            ("kalman", "stateY", 7, lambda: s._pose[1] + s._est_err[1]),
+            ("kalman", "stateZ", 7, lambda: s._z),
+            ("stabilizer", "yaw", 7, lambda: math.degrees(s._pose[2])),
+            *(("motor", f"m{k}", 3, s._motor_ratio) for k in range(1, 5)),
         ]
         return table
+
+    def _motor_ratio(self) -> float:
+        return float(HOVER_MOTOR_RATIO) if self.motors_running else 0.0
 
     @staticmethod
     def _build_params() -> list[list]:
@@ -393,23 +447,29 @@ class Firmware:
             nx, ny, nth = dynamics.step_reference(x, y, yaw + phi, speed, yawrate, dt)
             self._pose = [nx, ny, float(dynamics.wrap_angle(nth - phi))]
             self._z = z_sp + (self._z - z_sp) * math.exp(-dt / HEIGHT_TAU_S)
+            self._vz = (z_sp - self._z) / HEIGHT_TAU_S
         elif kind == "velocity":
             vx, vy, vz, yawrate = m[1:]
             self._pose = [x + vx * dt, y + vy * dt, float(dynamics.wrap_angle(yaw + yawrate * dt))]
             self._z = max(0.0, self._z + vz * dt)
+            self._vz = vz if self._z > 0.0 else 0.0
         elif kind == "position":
             px, py, pz, pyaw = m[1:]
             self._pose = [px, py, pyaw]
             self._z = pz
+            self._vz = 0.0
         elif kind == "hl":
             traj: _Trajectory = m[1]
             px, py, pz, pyaw = traj.at(now)
             self._pose = [px, py, pyaw]
             self._z = pz
+            self._vz = traj.vz(now)
         elif kind == "fall":
             z0, t0 = m[1], m[2]
             self._z = max(0.0, z0 - 0.5 * GRAVITY * (now - t0) ** 2)
-        # "rest" and "level" hold the pose
+            self._vz = -GRAVITY * (now - t0) if self._z > 0.0 else 0.0
+        else:  # "rest" and "level" hold the pose
+            self._vz = 0.0
         if kind not in ("rest", "fall"):
             self._motor_s += dt
         self._t_ref = now
@@ -418,6 +478,8 @@ class Firmware:
         """Re-derive the motion after a change of state or setpoint (after advancing)."""
         eff = self._effective_motion()
         if eff[0] == "off":
+            if self._motion[0] not in ("rest", "fall"):  # they ran until now
+                self.motor_stop = MotorStop(now, self._z, self._vz, self._stop_cause())
             if self._z > 0.0:
                 new: tuple = self._motion if self._motion[0] == "fall" else ("fall", self._z, now)
             else:
@@ -429,6 +491,17 @@ class Firmware:
         self._motion = new
         if eff[0] != "off":
             self._last_thrust_s = now
+
+    def _stop_cause(self) -> str:
+        """What turns the motors off now (for :class:`MotorStop`)."""
+        if self._dead:
+            return "power off"
+        if self._state not in _MOTORS_ALLOWED:
+            return f"supervisor: {self._state.value}"
+        if self._sp.kind == "hl":
+            landed = self._hl is not None and self._hl.kind == "land"
+            return "high-level landing finished" if landed else "high-level stop"
+        return self._sp.source or "stop setpoint"
 
     # -- the supervisor ------------------------------------------------------------------------
     def _supervise(self, now: float) -> None:
@@ -518,17 +591,20 @@ class Firmware:
         return self._next_supervisor_s
 
     # -- the commander ------------------------------------------------------------------------
-    def stream_setpoint(self, now: float, kind: str, values: tuple[float, ...]) -> None:
-        """A streamed setpoint: highest priority among ours, disables the high-level commander."""
-        self._sp = _Setpoint(kind, values, now, _PRIO_CRTP)
+    def stream_setpoint(
+        self, now: float, kind: str, values: tuple[float, ...], source: str = ""
+    ) -> None:
+        """A streamed setpoint: highest priority among ours, disables the high-level commander.
+        ``source`` names what sent a ``"null"`` one (the stop cause of :class:`MotorStop`)."""
+        self._sp = _Setpoint(kind, values, now, _PRIO_CRTP, source)
         if self._hl_mode != "disabled" and self._hl is not None:
             self._hl_mode = "disabled"
 
     def notify_setpoint_stop(self, now: float, remain_s: float) -> None:
         """Relax the streamed setpoint's priority and age it so that it expires in ``remain_s``."""
         setback = min(WDT_SHUTDOWN_S - remain_s, now - self.boot_s)
-        self._sp = _Setpoint(
-            self._sp.kind, self._sp.values, now - setback, min(self._sp.priority, _PRIO_HL)
+        self._sp = dataclasses.replace(
+            self._sp, stamp_s=now - setback, priority=min(self._sp.priority, _PRIO_HL)
         )
 
     def hl_addressed(self, group: int) -> bool:

@@ -111,7 +111,8 @@ class VcfServer:
             self.vehicles[index].reboot(self.clock())
 
     def snapshot(self, index: int) -> dict:
-        """A consistent view of vehicle ``index`` now: pose, state, battery, motors, params."""
+        """A consistent view of vehicle ``index`` now: pose, state, battery, motors (and when,
+        where and why they last stopped), params, the one-shot commands received."""
         with self.lock:
             v = self.vehicles[index]
             v.advance(self.clock())
@@ -128,6 +129,8 @@ class VcfServer:
                 "params": v.param_values,
                 "packets_in": v.packets_in,
                 "packets_out": v.packets_out,
+                "received": list(v.received),
+                "motor_stop": v.motor_stop,
                 "streamed": self.streamed[index],
                 "dropped": self.dropped[index],
             }

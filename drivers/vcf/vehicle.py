@@ -12,6 +12,7 @@ Example::
 
 from __future__ import annotations
 
+import collections
 import math
 import struct
 from collections.abc import Sequence
@@ -61,8 +62,11 @@ class VirtualCrazyflie(Firmware):
 
     ``start`` is the pose on the floor at power-on ``(x_m, y_m, yaw_rad)``. ``protocol_version``
     is what the platform service reports (cflib uses the supervisor port from 12 on, legacy
-    fallbacks below). ``auto_arm`` arms the vehicle by itself after the pre-flight checks (as
-    brushed Crazyflie 2.x firmware does); off, arming must be requested.
+    fallbacks below; below 12 the vehicle has no supervisor port, as that firmware had none).
+    ``auto_arm`` arms the vehicle by itself after the pre-flight checks (as brushed Crazyflie 2.x
+    firmware does); off, arming must be requested. An auto-arming vehicle accepts a disarm and
+    arms itself again at the supervisor's next pass, as the firmware's supervisor does: it stays
+    armed. ``faults.missing_log`` leaves log groups or variables out of its TOC.
     ``landed_hysteresis_s`` is the firmware's 2 s before a vehicle with idle motors is no longer
     "flying"; tests may shorten it. The vehicle is driven by :meth:`receive` and :meth:`poll`
     with a time ``now`` (s, monotonic) from its server, which also owns the lock.
@@ -82,7 +86,14 @@ class VirtualCrazyflie(Firmware):
         super().__init__(
             name, start, faults, auto_arm=auto_arm, landed_hysteresis_s=landed_hysteresis_s
         )
-        table = self.log_variables()
+        full = self.log_variables()
+        for entry in self.faults.missing_log:
+            if not any(entry in (g, f"{g}.{n}") for g, n, *_ in full):
+                raise ValueError(
+                    f"missing_log: {entry!r} is no log group or variable of the vcf (it logs "
+                    f"{', '.join(sorted({g for g, *_ in full}))})"
+                )
+        table = [row for row in full if self.faults.logs(row[0], row[1])]
         self._log_vars = [(g, n, t) for g, n, t, _ in table]
         self._log_getters = [f for *_, f in table]
         self._log_crc = toc_crc(b"log", [(t, g, n) for (g, n, t) in self._log_vars])
@@ -95,6 +106,13 @@ class VirtualCrazyflie(Firmware):
         self._blocks: dict[int, _LogBlock] = {}
         self.packets_in = 0
         self.packets_out = 0
+        #: The one-shot commands received, ``(time_s, what)``, oldest first (the last 256): arming
+        #: requests, emergency stops, high-level commands, stop and zero-thrust setpoints,
+        #: notify-setpoint-stop; not the streamed setpoints, poses or keepalives.
+        self.received: collections.deque[tuple[float, str]] = collections.deque(maxlen=256)
+
+    def _heard(self, now: float, what: str) -> None:
+        self.received.append((now, what))
 
     # -- I/O with the server ------------------------------------------------------------------
     def poll(self, now: float) -> list[bytes]:
@@ -173,10 +191,13 @@ class VirtualCrazyflie(Firmware):
             return [packet(PORT_PLATFORM, 1, bytes([0, self.protocol_version]))]
         if ch == 1 and data[0] == 1:
             return [packet(PORT_PLATFORM, 1, b"\x01vcf-flightlab")]
-        if ch == 0 and data[0] == 1:  # legacy arming request
-            self.request_arming(bool(data[1]))
-        elif ch == 0 and data[0] == 2:
-            self.recover()
+        if ch == 0 and data[0] == 1:  # legacy arming request, answered [command, success]
+            self._heard(now, "arm (platform)" if data[1] else "disarm (platform)")
+            ok = self.request_arming(bool(data[1]))
+            return [packet(PORT_PLATFORM, 0, bytes([1, ok]))]
+        if ch == 0 and data[0] == 2:
+            self._heard(now, "crash recovery (platform)")
+            return [packet(PORT_PLATFORM, 0, bytes([2, self.recover()]))]
         return []
 
     def _on_mem(self, now: float, ch: int, data: bytes) -> list[bytes]:
@@ -294,17 +315,20 @@ class VirtualCrazyflie(Firmware):
     def _on_rpyt(self, now: float, ch: int, data: bytes) -> list[bytes]:
         _roll, _pitch, _yawrate, thrust = struct.unpack("<fffH", data[:14])
         if thrust == 0:
-            self.stream_setpoint(now, "null", ())
+            self._heard(now, "zero-thrust setpoint")
+            self.stream_setpoint(now, "null", (), source="zero-thrust setpoint")
         return []
 
     def _on_generic(self, now: float, ch: int, data: bytes) -> list[bytes]:
         kind = data[0]
         if ch == 1:
             if kind == 0:  # notify setpoint stop
+                self._heard(now, "notify setpoint stop")
                 self.notify_setpoint_stop(now, struct.unpack("<I", data[1:5])[0] / 1000.0)
             return []
         if kind == 0:  # stop
-            self.stream_setpoint(now, "null", ())
+            self._heard(now, "stop setpoint")
+            self.stream_setpoint(now, "null", (), source="stop setpoint")
         elif kind in (10, 5):  # hover, legacy hover (yaw rate negated)
             vx, vy, yawrate, z = struct.unpack("<ffff", data[1:17])
             sign = 1.0 if kind == 10 else -1.0
@@ -327,11 +351,13 @@ class VirtualCrazyflie(Firmware):
             return []
         here = self.pose
         if cmd == 3:  # stop: the planner goes idle, the motors stop
+            self._heard(now, "high-level stop")
             self.hl_stop(now)
         elif cmd in (7, 8):  # take-off 2, land 2: height, yaw, use current yaw, duration
             height, yaw, use_current, duration = struct.unpack("<ff?f", data[2:15])
             target_yaw = here[3] if use_current else yaw
             end = (here[0], here[1], height, target_yaw)
+            self._heard(now, "high-level take-off" if cmd == 7 else "high-level land")
             self.hl_fly(now, "takeoff" if cmd == 7 else "land", end, duration)
         elif cmd in (4, 12):  # go to (legacy, 2): relative, [linear], x, y, z, yaw, duration
             if cmd == 4:
@@ -342,6 +368,7 @@ class VirtualCrazyflie(Firmware):
                 x, y, z, yaw, duration = struct.unpack("<fffff", data[4:24])
             if relative:
                 x, y, z, yaw = here[0] + x, here[1] + y, here[2] + z, here[3] + yaw
+            self._heard(now, "high-level go-to")
             self.hl_fly(now, "goto", (x, y, z, yaw), duration)
         else:
             self.console(f"HL: command {cmd} not supported by the vcf")
@@ -349,6 +376,8 @@ class VirtualCrazyflie(Firmware):
 
     # supervisor, localization ---------------------------------------------------------------
     def _on_supervisor(self, now: float, ch: int, data: bytes) -> list[bytes]:
+        if self.protocol_version < 12:
+            return []  # the firmware got its supervisor port with protocol version 12
         cmd = data[0]
         if ch == 0:
             if cmd == 0x0C:
@@ -361,13 +390,16 @@ class VirtualCrazyflie(Firmware):
         if ch != 1:
             return []
         if cmd == 0x01:
+            self._heard(now, "arm" if data[1] else "disarm")
             ok = self.request_arming(bool(data[1]))
             self._supervise(now)
             return [packet(PORT_SUPERVISOR, 1, bytes([0x81, ok, self.armed]))]
         if cmd == 0x02:
+            self._heard(now, "crash recovery")
             ok = self.recover()
             return [packet(PORT_SUPERVISOR, 1, bytes([0x82, ok, not self.crashed]))]
         if cmd == 0x03:
+            self._heard(now, "emergency stop")
             self.emergency_stop(now)
         elif cmd == 0x04:
             self.estop_keepalive(now)
@@ -381,6 +413,7 @@ class VirtualCrazyflie(Firmware):
         if kind == 8:  # external pose
             self.external_pose(struct.unpack("<fffffff", data[1:29]))
         elif kind == 3 and self.protocol_version < 12:
+            self._heard(now, "emergency stop (localization)")
             self.emergency_stop(now)
         elif kind == 4 and self.protocol_version < 12:
             self.estop_keepalive(now)
