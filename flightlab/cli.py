@@ -277,6 +277,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
             pacing="realtime" if realtime else "lockstep",
             progress=progress,
             telemetry=telemetry,
+            warn=lambda message: print(f"flightlab: warning: {message}", file=sys.stderr),
         )
     _print_summary(result.summary, run_dir)
     if telemetry.path is not None:

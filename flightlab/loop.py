@@ -100,6 +100,7 @@ class ControlLoop:
         progress: ProgressFn | None = None,
         starts: StartsFn | None = None,
         telemetry: FlightTelemetry | None = None,
+        warn: Callable[[str], None] | None = None,
     ) -> None:
         self.mission = mission
         self.task = Task(mission)
@@ -114,6 +115,9 @@ class ControlLoop:
         self.progress = progress
         self.starts = starts
         self.telemetry = telemetry or NullTelemetry()
+        self.warn = warn
+        #: The plant's notices, as recorded: ``{"kind", "agent", "message"}`` (``summary.json``).
+        self.warnings: list[dict[str, Any]] = []
         self.acc = SummaryAccumulator(mission, chain.names)
         w = mission.watchdog
         window = round(w.deadlock_window_s * mission.rate_hz)
@@ -134,6 +138,7 @@ class ControlLoop:
         wall0 = time.monotonic()
         try:
             with flight(self.plant):
+                self._plant_notices()
                 self._event("takeoff", "none", None, "all vehicles airborne")
                 for ep in range(self.n_episodes):
                     self._episode = ep
@@ -142,19 +147,23 @@ class ControlLoop:
                         self.progress(ep + 1, self.n_episodes, self.acc)
                     if outcome != "completed":
                         break
+            self._plant_notices()
             if self._stopped:
                 self._event("stopped", "stop", None, "motors stopped; vehicles closed")
             else:
                 self._event("landing", "none", None, "vehicles landed and closed")
         except FlightlabError as err:
+            self._plant_notices()
             outcome, reason = "aborted", str(err)
             self._event("abort", "stop", None, reason)
         except KeyboardInterrupt as err:
             # Outside the step loop (take-off, flying to the start, landing): the flight scope
             # has already landed or stopped the vehicles on its way out.
+            self._plant_notices()
             outcome, reason = "interrupted", interrupt_reason(err)
             self._event("interrupted", "land", None, reason)
         finally:
+            self._plant_notices()
             # The backend's own counts (for example the mocap poses received and dropped per
             # body) go into the records and the summary.
             plant_stats = self.plant.stats()
@@ -164,10 +173,23 @@ class ControlLoop:
                 reason=reason,
                 wall_s=time.monotonic() - wall0,
                 plant=plant_stats,
+                warnings=self.warnings,
                 **summary_extra,
             )
             self.recorder.close()
         return FlightResult(outcome, reason, summary)
+
+    def _plant_notices(self) -> None:
+        """The plant's notices since the last call (a vehicle that does not log its battery, one
+        that stays armed after landing): each a ``warn`` event, kept for the summary and passed to
+        ``warn`` (the command line prints it), once."""
+        for notice in self.plant.notices():
+            self.warnings.append(
+                {"kind": notice.kind, "agent": notice.agent, "message": notice.message}
+            )
+            self._event(notice.kind, "warn", notice.agent, notice.message)
+            if self.warn is not None:
+                self.warn(notice.message)
 
     def _event(self, kind: str, response: str, agent: int | None, message: str) -> None:
         t_s = self.clock.now()

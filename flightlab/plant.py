@@ -64,6 +64,18 @@ class HealthReport:
 
 
 @dataclass(frozen=True)
+class Notice:
+    """Something a backend found that the operator should know but the loop need not act on (a
+    vehicle that does not log its battery, one that stays armed after landing): ``kind`` names it,
+    ``agent`` the agent (None: several or all) and ``message`` says what and what it means. The
+    loop records each as a ``warn`` event (:meth:`Plant.notices`)."""
+
+    kind: str
+    agent: int | None
+    message: str
+
+
+@dataclass(frozen=True)
 class Health:
     """Health of every agent, arrays of shape ``(N,)``.
 
@@ -125,6 +137,7 @@ class Plant(abc.ABC):
         self.low = np.asarray(low, dtype=float)
         self.high = np.asarray(high, dtype=float)
         self._phase = Phase.IDLE
+        self._notices: list[Notice] = []
 
     # -- lifecycle ---------------------------------------------------------------------------
     @property
@@ -208,6 +221,16 @@ class Plant(abc.ABC):
                 self._do_close()
         finally:
             self._phase = Phase.CLOSED
+
+    def notices(self) -> list[Notice]:
+        """The backend's notices (:class:`Notice`) since the last call, oldest first; each is
+        returned once. Does not block; valid in every phase, after :meth:`close` too."""
+        out, self._notices = self._notices, []
+        return out
+
+    def _notice(self, kind: str, agent: int | None, message: str) -> None:
+        """Tell the operator something (a backend's hook; see :class:`Notice`)."""
+        self._notices.append(Notice(kind, agent, message))
 
     def stats(self) -> dict[str, Any]:
         """Plain-data counts the backend kept over the flight, by topic (for example ``mocap``:

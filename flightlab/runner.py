@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Literal
 
@@ -38,11 +39,13 @@ def run_flight(
     progress: ProgressFn | None = None,
     starts: StartsFn | None = None,
     telemetry: FlightTelemetry | None = None,
+    warn: Callable[[str], None] | None = None,
 ) -> FlightResult:
     """Fly ``mission`` on ``plant`` and leave ``mission.json``, records and ``summary.json``.
 
     ``telemetry`` (default: none) is shown every tick; the caller opens and closes it
-    (:func:`flightlab.telemetry.open_flight_telemetry`).
+    (:func:`flightlab.telemetry.open_flight_telemetry`). ``warn`` gets each of the plant's
+    notices once, as it is recorded (the command line prints them).
     """
     clock = clock or MonotonicClock()
     chain = chain or build_chain(mission)
@@ -71,6 +74,7 @@ def run_flight(
         progress=progress,
         starts=starts,
         telemetry=telemetry,
+        warn=warn,
     )
     try:
         result = loop.run(backend=backend, policy=policy_name, run_dir=str(run_dir))
@@ -84,6 +88,7 @@ def run_flight(
             policy=policy_name,
             run_dir=str(run_dir),
             plant=plant.stats(),
+            warnings=loop.warnings,
         )
         write_json_atomic(run_dir / "summary.json", summary)
         raise
