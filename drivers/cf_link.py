@@ -1,10 +1,32 @@
 """The cflib links of a Crazyflie fleet, one per vehicle: connecting them all at once (and saying
-which stalled where), the parameters, the estimator's settling, the telemetry log block and what
-it carries, the link's health, and closing them quickly.
+which stalled where), what each vehicle's log offers, the parameters, the estimator's settling,
+the telemetry log blocks and what they carry, the link's health, and closing them quickly.
+
+What is read from a vehicle's log is decided from its log TOC (:func:`plan_log`): each of
+:data:`SIGNALS` lists the variables that carry it, the first set the TOC has in full is used.
+
+=============  ===================================================  ==============================
+signal         variables (first choice, then the alternative)       without any of them
+=============  ===================================================  ==============================
+position       ``stateEstimate.x/y/z``; ``kalman.stateX/Y/Z``       refused at connect (required)
+yaw            ``stateEstimate.yaw``; ``stabilizer.yaw``            refused at connect (required)
+supervisor     ``supervisor.info``; the legacy ``sys.armed``,       refused at connect (required);
+               ``sys.canfly``, ``sys.isFlying``, ``sys.isTumbled``  the legacy set: a warning (no
+                                                                    lock bit)
+battery        ``pm.vbat``                                          a warning: no battery checks
+variances      ``kalman.varPX/varPY/varPZ``                         a warning: no estimate-settled
+                                                                    check
+motors         ``motor.m1..m4``                                     a warning: the motors' stop
+                                                                    after landing is not confirmed
+=============  ===================================================  ==============================
+
+A refusal is a :class:`~flightlab.errors.PlantError` naming the vehicle and the variables; a
+warning is a :class:`~flightlab.plant.Notice` (``log_missing``, ``log_fallback``) naming them and
+what goes without them, passed to ``notify``.
 
 Example::
 
-    fleet = Fleet(uris, names, mission.crazyflie, MonotonicClock())
+    fleet = Fleet(uris, names, mission.crazyflie, MonotonicClock(), notify=print)
     fleet.create()
     try:
         fleet.connect()                       # PlantError naming the URI on a failure
@@ -26,26 +48,158 @@ import cflib.crtp
 import numpy as np
 from cflib.crazyflie import Crazyflie
 from cflib.crazyflie.log import LogConfig
+from cflib.crazyflie.supervisor import BIT_CAN_FLY, BIT_IS_ARMED, BIT_IS_FLYING, BIT_IS_TUMBLED
 
 from drivers.cf_timing import LogClock
 from flightlab import dynamics
 from flightlab.clock import Clock
 from flightlab.errors import PlantError
 from flightlab.mission import CrazyflieConfig
+from flightlab.plant import Notice
 
 #: The estimate has settled when every position variance moved less than this (m^2) over the
 #: last ESTIMATE_WINDOW samples (10 ms apart), within ``crazyflie.estimate_timeout_s``.
 ESTIMATE_SPREAD = 1e-3
 ESTIMATE_WINDOW = 10
-#: Log variables of the telemetry block and the types they are fetched as.
-LOG_VARIABLES = (
-    ("stateEstimate.x", "float"),
-    ("stateEstimate.y", "float"),
-    ("stateEstimate.z", "float"),
-    ("stateEstimate.yaw", "float"),
-    ("pm.vbat", "float"),
-    ("supervisor.info", "uint16_t"),
+#: Period of the motor log block (``motor.m1..m4``), ms: read only to confirm a stop.
+MOTOR_LOG_PERIOD_MS = 100
+#: Without a motor log: how long after the stop at the end of a landing the plant waits before it
+#: goes on (a few of the firmware's 40 ms supervisor passes and the radio's latency), s.
+MOTOR_STOP_SETTLE_S = 0.15
+
+#: The variables of one choice of a :class:`LogSignal`, with the types they are fetched as.
+Choice = tuple[tuple[str, str], ...]
+
+
+@dataclass(frozen=True)
+class LogSignal:
+    """Something the plant reads from a vehicle's log. ``choices``: the sets of variables that
+    carry it, in order of preference (the first one the vehicle's log TOC has in full is used).
+    ``required``: a vehicle that logs none of them is refused at connect; ``use`` then says what
+    flightlab needs it for, else what goes without it. ``fallback``: when non-empty, what is lost
+    with a later choice (a warning)."""
+
+    name: str
+    choices: tuple[Choice, ...]
+    required: bool
+    use: str
+    fallback: str = ""
+
+
+def _floats(*names: str) -> Choice:
+    return tuple((n, "float") for n in names)
+
+
+POSITION = LogSignal(
+    "position",
+    (
+        _floats("stateEstimate.x", "stateEstimate.y", "stateEstimate.z"),
+        _floats("kalman.stateX", "kalman.stateY", "kalman.stateZ"),
+    ),
+    True,
+    "its position estimate (the agent's state)",
 )
+YAW = LogSignal(
+    "yaw", (_floats("stateEstimate.yaw"), _floats("stabilizer.yaw")), True, "its heading"
+)
+SUPERVISOR = LogSignal(
+    "supervisor",
+    (
+        (("supervisor.info", "uint16_t"),),
+        tuple((n, "uint8_t") for n in ("sys.armed", "sys.canfly", "sys.isFlying", "sys.isTumbled")),
+    ),
+    True,
+    "its supervisor's state (arming, disarming, a lock or a crash)",
+    fallback="a locked vehicle (an emergency stop, a setpoint timeout) is seen only when it is "
+    "also tumbled, and whether it arms itself is not known",
+)
+BATTERY = LogSignal(
+    "battery",
+    (_floats("pm.vbat"),),
+    False,
+    "no battery monitoring: the pre-flight battery check and the watchdog's battery_warn_v and "
+    "battery_critical_v limits are inactive; watch the battery by hand",
+)
+VARIANCES = LogSignal(
+    "variances",
+    (_floats("kalman.varPX", "kalman.varPY", "kalman.varPZ"),),
+    False,
+    "the estimate-settled check after the estimator reset is skipped; check by hand that the "
+    "position estimate is still before take-off",
+)
+MOTORS = LogSignal(
+    "motors",
+    (tuple((f"motor.m{k}", "uint16_t") for k in range(1, 5)),),
+    False,
+    "the motors' stop at the end of a landing is not confirmed from telemetry; flightlab waits "
+    f"{MOTOR_STOP_SETTLE_S:g} s after the stop instead",
+)
+#: The signals of the telemetry block (one per vehicle, at ``crazyflie.log_period_ms``); the
+#: variances (while the estimate settles) and the motors have blocks of their own.
+TELEMETRY = (POSITION, YAW, BATTERY, SUPERVISOR)
+SIGNALS = (*TELEMETRY, VARIANCES, MOTORS)
+
+
+@dataclass(frozen=True)
+class LogPlan:
+    """What one vehicle's log TOC offers: per signal name, the choice used (a signal it logs none
+    of is absent). Built by :func:`plan_log`; decodes the telemetry block's samples."""
+
+    used: dict[str, Choice]
+
+    def variables(self, signals: Sequence[LogSignal]) -> list[tuple[str, str]]:
+        """The variables to log for ``signals`` (those it has), with their fetch types."""
+        return [v for sig in signals for v in self.used.get(sig.name, ())]
+
+    @property
+    def legacy_supervisor(self) -> bool:
+        """True when the supervisor's state comes from the legacy ``sys.*`` variables."""
+        return self.used.get("supervisor", SUPERVISOR.choices[0]) != SUPERVISOR.choices[0]
+
+    def pose(self, data: dict) -> tuple[float, float, float, float]:
+        """``(x_m, y_m, z_m, yaw_deg)`` of a telemetry sample."""
+        x, y, z = (float(data[n]) for n, _ in self.used["position"])
+        return x, y, z, float(data[self.used["yaw"][0][0]])
+
+    def battery_v(self, data: dict) -> float:
+        """The battery voltage of a telemetry sample, V (NaN: not logged)."""
+        return float(data["pm.vbat"]) if "battery" in self.used else math.nan
+
+    def supervisor_info(self, data: dict) -> int:
+        """The supervisor bitfield of a telemetry sample (built from ``sys.*`` on firmware that
+        logs only those: armed, can fly, flying, tumbled)."""
+        if not self.legacy_supervisor:
+            return int(data["supervisor.info"])
+        bits = (BIT_IS_ARMED, BIT_CAN_FLY, BIT_IS_FLYING, BIT_IS_TUMBLED)
+        values = (data[n] for n, _ in self.used["supervisor"])
+        return sum(1 << bit for bit, v in zip(bits, values) if v)
+
+
+def plan_log(logged: Callable[[str], bool], signals: Sequence[LogSignal] = SIGNALS) -> LogPlan:
+    """The :class:`LogPlan` of a vehicle whose log TOC has ``group.name`` when
+    ``logged(group.name)``: for each signal, its first choice logged in full."""
+    used: dict[str, Choice] = {}
+    for sig in signals:
+        for choice in sig.choices:
+            if all(logged(n) for n, _ in choice):
+                used[sig.name] = choice
+                break
+    return LogPlan(used)
+
+
+def lacking(sig: LogSignal, logged: Callable[[str], bool]) -> str:
+    """The variables of ``sig`` a vehicle does not log, for messages: ``pm.vbat``, or
+    ``stateEstimate.yaw (nor the alternative stabilizer.yaw)``."""
+    first = ", ".join(n for n, _ in sig.choices[0] if not logged(n))
+    others = []
+    for choice in sig.choices[1:]:
+        names = [n for n, _ in choice]
+        absent = [n for n in names if not logged(n)]
+        if absent == names:
+            others.append(f"nor the alternative {', '.join(names)}")
+        else:
+            others.append(f"nor all of the alternative {', '.join(names)}: no {', '.join(absent)}")
+    return first + (f" ({'; '.join(others)})" if others else "")
 
 
 _drivers_ready = False
@@ -93,6 +247,11 @@ class Link:
     rtt_s: float = 0.0
     radio_quality: float = 1.0
     log_config: LogConfig | None = None
+    log_plan: LogPlan = field(default_factory=lambda: LogPlan({}))
+    # the motor log (None: not logged); a motor counts as running above the firmware's idle thrust
+    motors_on: bool | None = None
+    motors_rx_s: float = -math.inf
+    idle_thrust: float = 0.0
 
     def label(self) -> str:
         """The vehicle in messages: ``cf1 (radio://0/80/2M/E7E7E7E701)``."""
@@ -101,15 +260,22 @@ class Link:
 
 class Fleet:
     """The links to N vehicles (``uris`` and ``names`` in agent order), on the plant's clock.
+    ``notify`` gets the warnings about what the vehicles' logs lack (:class:`Notice`).
 
     Telemetry fields of a :class:`Link` are written by cflib's receive thread and read under the
     link's ``lock`` (:meth:`telemetry`)."""
 
     def __init__(
-        self, uris: Sequence[str], names: Sequence[str], config: CrazyflieConfig, clock: Clock
+        self,
+        uris: Sequence[str],
+        names: Sequence[str],
+        config: CrazyflieConfig,
+        clock: Clock,
+        notify: Callable[[Notice], None] | None = None,
     ) -> None:
         self.cfg = config
         self.clock = clock
+        self.notify = notify or (lambda _notice: None)
         self.links = [Link(i, names[i], uris[i]) for i in range(len(uris))]
 
     def now(self) -> float:
@@ -162,9 +328,10 @@ class Fleet:
             )
 
     def connect(self) -> None:
-        """Open every link at once and wait for all (TOCs, parameter values); then set the
-        parameters, wait for the estimators to settle and start the telemetry log block.
-        Raises :class:`~flightlab.errors.PlantError` naming the URI and the stage it stalled in."""
+        """Open every link at once and wait for all (TOCs, parameter values); then check what
+        each vehicle logs, set the parameters, wait for the estimators to settle and start the
+        telemetry log blocks. Raises :class:`~flightlab.errors.PlantError` naming the URI and the
+        stage it stalled in, or the log variables a vehicle lacks."""
         for link in self.links:
             link.cf.open_link(link.uri)  # asynchronous: the set-up runs in cflib's threads
         timeout = self.cfg.connect_timeout_s
@@ -173,6 +340,7 @@ class Fleet:
         problems = [p for p in problems if p]
         if problems:
             raise PlantError("; ".join(problems))
+        self._plan_logs()
         self._set_params()
         self._wait_for_estimators()
         self._start_telemetry()
@@ -220,6 +388,50 @@ class Fleet:
             f"{who}: parameter values did not all arrive within {timeout:g} s; retry, or raise "
             "crazyflie.connect_timeout_s"
         )
+
+    def _plan_logs(self) -> None:
+        """Each vehicle's :class:`LogPlan` from its log TOC; a required signal it logs none of is a
+        PlantError naming the variables, an optional one (or a fallback that sees less) a notice
+        naming them and what goes without them (one per signal, naming every vehicle)."""
+        logged = {
+            lk.index: (lambda n, toc=lk.cf.log.toc: toc.get_element_by_complete_name(n) is not None)
+            for lk in self.links
+        }
+        for lk in self.links:
+            lk.log_plan = plan_log(logged[lk.index])
+        refused = [
+            f"{lk.label()} does not log {lacking(sig, logged[lk.index])}; flightlab needs it for "
+            f"{sig.use}; check the vehicle's firmware build (cfclient's log TOC lists what it logs)"
+            for sig in SIGNALS
+            if sig.required
+            for lk in self.links
+            if sig.name not in lk.log_plan.used
+        ]
+        if refused:
+            raise PlantError("; ".join(refused))
+        for sig in SIGNALS:
+            missing = [lk for lk in self.links if sig.name not in lk.log_plan.used]
+            fallback = [
+                lk
+                for lk in self.links
+                if sig.fallback and lk.log_plan.used.get(sig.name, sig.choices[0]) != sig.choices[0]
+            ]
+            if missing:
+                what = lacking(sig, logged[missing[0].index])
+                self._notify_about("log_missing", missing, f"not log {what}: {sig.use}")
+            if fallback:
+                used = ", ".join(n for n, _ in fallback[0].log_plan.used[sig.name])
+                first = ", ".join(n for n, _ in sig.choices[0])
+                self._notify_about(
+                    "log_fallback", fallback, f"not log {first}, only {used}: {sig.fallback}"
+                )
+
+    def _notify_about(self, kind: str, links: Sequence[Link], what: str) -> None:
+        """One notice about ``links``: ``cf1 (uri) does <what>``, ``cf1 (...), cf2 (...) do ...``."""
+        who = ", ".join(lk.label() for lk in links)
+        verb = "does" if len(links) == 1 else "do"
+        agent = links[0].index if len(links) == 1 else None
+        self.notify(Notice(kind, agent, f"{who} {verb} {what}"))
 
     def _set_params(self) -> None:
         wanted: list[tuple[str, float]] = [
@@ -306,17 +518,13 @@ class Fleet:
                 conf.delete()
 
     def _start_telemetry(self) -> None:
+        """The telemetry block of every vehicle (what its :class:`LogPlan` has of
+        :data:`TELEMETRY`) and, where it logs them, the motor block; waits for a first sample."""
         period = self.cfg.log_period_ms
         for link in self.links:
             cf = link.cf
-            for var, _ in LOG_VARIABLES:
-                if cf.log.toc.get_element_by_complete_name(var) is None:
-                    raise PlantError(
-                        f"{link.label()} does not log {var}; update its firmware (flightlab "
-                        "needs the supervisor port and supervisor.info, firmware 2025.02 or later)"
-                    )
             conf = LogConfig(name="flightlab", period_in_ms=period)
-            for var, fetch in LOG_VARIABLES:
+            for var, fetch in link.log_plan.variables(TELEMETRY):
                 conf.add_variable(var, fetch)
             conf.data_received_cb.add_callback(
                 lambda ts, data, _conf, lk=link: self._on_telemetry(lk, ts, data)
@@ -324,6 +532,18 @@ class Fleet:
             cf.log.add_config(conf)
             link.log_config = conf
             conf.start()
+            if MOTORS.name in link.log_plan.used:
+                # brushless motors idle above 0 while armed: "running" is above the idle thrust
+                idle = cf.param.values.get("powerDist", {}).get("idleThrust")
+                link.idle_thrust = float(idle) if idle is not None else 0.0
+                motors = LogConfig(name="flightlab-motors", period_in_ms=MOTOR_LOG_PERIOD_MS)
+                for var, fetch in link.log_plan.variables([MOTORS]):
+                    motors.add_variable(var, fetch)
+                motors.data_received_cb.add_callback(
+                    lambda _ts, data, _conf, lk=link: self._on_motors(lk, data)
+                )
+                cf.log.add_config(motors)
+                motors.start()
         ok = self.wait(lambda: all(lk.samples > 0 for lk in self.links), 2.0 + 0.01 * period)
         if not ok:
             silent = [lk.label() for lk in self.links if lk.samples == 0]
@@ -334,21 +554,29 @@ class Fleet:
     def _on_telemetry(self, link: Link, timestamp_ms: int, data: dict) -> None:
         """A log packet (cflib's receive thread): pose, battery, supervisor, and the timing."""
         rx = self.now()
+        plan = link.log_plan
         with link.lock:
             stamp = link.log_clock.stamp(timestamp_ms, rx, link.rx_s, link.rtt_s)
             link.stamp_s = max(link.stamp_s, stamp)
-            yaw = float(dynamics.wrap_angle(math.radians(data["stateEstimate.yaw"])))
-            link.pose = (
-                float(data["stateEstimate.x"]),
-                float(data["stateEstimate.y"]),
-                float(data["stateEstimate.z"]),
-                yaw,
-            )
-            link.vbat = float(data["pm.vbat"])
-            link.info = int(data["supervisor.info"])
+            x, y, z, yaw_deg = plan.pose(data)
+            link.pose = (x, y, z, float(dynamics.wrap_angle(math.radians(yaw_deg))))
+            link.vbat = plan.battery_v(data)
+            link.info = plan.supervisor_info(data)
             link.rx_s = rx
             link.rx_times.append(rx)
             link.samples += 1
+
+    def _on_motors(self, link: Link, data: dict) -> None:
+        """A motor log packet (cflib's receive thread): whether any motor runs above idle."""
+        rx = self.now()
+        with link.lock:
+            link.motors_on = any(float(v) > link.idle_thrust for v in data.values())
+            link.motors_rx_s = rx
+
+    def motors(self, link: Link) -> tuple[bool | None, float]:
+        """Whether the link's motors run (None: not logged) and when that was heard, plant s."""
+        with link.lock:
+            return link.motors_on, link.motors_rx_s
 
     def close(self) -> None:
         """Close every link, in parallel (a few tenths of a second each)."""

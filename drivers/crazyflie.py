@@ -8,21 +8,28 @@ phase step    what the vehicles are told (every step confirmed from telemetry, w
 connect       open every link at once with cflib's asynchronous ``Crazyflie.open_link`` and wait
               for all of them (link, log and param TOCs through the TOC cache, parameter values)
               up to ``crazyflie.connect_timeout_s``; a failure closes every link and names the URI,
-              the stage it stalled in and what to check. Then set the parameters (Kalman estimator,
-              an estimator reset, the mission's ``crazyflie.params``) and start one log block per
-              vehicle at ``crazyflie.log_period_ms``.
+              the stage it stalled in and what to check. Then check what each vehicle logs (a
+              required variable missing refuses it, naming the variable; an optional one is a
+              warning naming what goes without it: :mod:`drivers.cf_link`), set the parameters
+              (Kalman estimator, an estimator reset, the mission's ``crazyflie.params``) and start
+              one log block per vehicle at ``crazyflie.log_period_ms`` (and the motor block).
 arm           the supervisor's arming request (cflib falls back to the legacy platform request on
-              protocol versions below 12), until the supervisor reports armed
+              protocol versions below 12), until the supervisor reports armed (at once on a vehicle
+              that arms itself)
 takeoff       high-level commander take-off to ``flight_height_m`` over ``takeoff_duration_s``
 begin_episode notify-setpoint-stop, then a high-level go-to to each agent's start pose (skipped
               when every agent is already there)
 command       one streamed setpoint per agent per tick (the loop's rate), see below
-land          notify-setpoint-stop, then a high-level land over ``land_duration_s``; a second
-              Ctrl-C while landing stops the motors at once
+land          notify-setpoint-stop, then a high-level land to z = 0 over ``land_duration_s``;
+              once it is down and the landing trajectory has ended, the high-level stop (the motors
+              stop by the commander, on the ground), confirmed from the motor log where there is
+              one; a second Ctrl-C while landing stops the motors at once
 disarm        after the supervisor stops counting the vehicle as flying (the firmware's 2 s
-              hysteresis: disarming earlier locks it), a disarm request
-emergency     the supervisor's emergency stop (locks the vehicle until it is rebooted)
-close         every link closed (after a zero setpoint cflib sends itself)
+              hysteresis: disarming earlier locks it), a disarm request; a vehicle that stays armed
+              (auto-arming firmware arms itself again) is a warning: its motors are stopped
+emergency     the supervisor's emergency stop (locks the vehicle until it is rebooted); not after a
+              landing whose stop was confirmed: the motors are already off
+close         every link closed (after a zero setpoint cflib sends itself, to stopped motors)
 ============  ===================================================================================
 
 **The unicycle command.** ``(v_m_s, omega_rad_s)`` becomes, with ``setpoint_mode: hover``, a hover
@@ -34,7 +41,8 @@ length is ``v sinc(omega dt / 2)`` (``dt`` the control period), so that holding 
 ends where the exact unicycle arc ends; ``vz`` steers the height back to ``flight_height_m``.
 
 **State and health.** One log block per vehicle carries ``stateEstimate.x/y/z/yaw``, ``pm.vbat``
-and ``supervisor.info``. The pose comes from a :class:`StateSource`: :class:`OnboardEstimate` (the
+and ``supervisor.info`` (or the alternatives its firmware logs; without ``pm.vbat`` the battery is
+NaN: no battery checks). The pose comes from a :class:`StateSource`: :class:`OnboardEstimate` (the
 vehicle's own estimate from that block) is the default; :class:`drivers.mocap.MocapSource`
 (motion capture over zenoh, ``--mocap``) replaces it and forwards every pose to the vehicle.
 Log timestamps (the vehicle's ms clock) are mapped onto the plant clock with the lowest observed
@@ -64,7 +72,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from drivers.cf_link import Fleet, Link
+from drivers.cf_link import MOTOR_STOP_SETTLE_S, Fleet, Link
 from flightlab import dynamics
 from flightlab.clock import Clock, MonotonicClock
 from flightlab.errors import ConfigError, PlantError
@@ -78,6 +86,7 @@ logging.getLogger("cflib").addHandler(logging.NullHandler())
 
 #: Supervisor bitfield bits (``supervisor.info``).
 BIT_ARMED = 1 << 1
+BIT_AUTO_ARMED = 1 << 2
 BIT_FLYING = 1 << 4
 BIT_TUMBLED = 1 << 5
 BIT_LOCKED = 1 << 6
@@ -100,6 +109,14 @@ BIT_NAMES = (
 NOTIFY_STOP_VALID_MS = 500
 #: A landed vehicle is below this height, m.
 LANDED_Z_M = 0.05
+#: How long the motors have to stop after the high-level stop at the end of a landing, s.
+MOTOR_STOP_TIMEOUT_S = 1.0
+#: How long a disarm request has to take effect before the vehicle counts as staying armed, s.
+DISARM_TIMEOUT_S = 2.0
+#: How long an auto-arming firmware's supervisor takes to settle: after a landing it resets and
+#: arms itself again (four 40 ms passes), after a disarm request it arms itself again (two). The
+#: disarm is asked this long after the landing, and its outcome read this long after, s.
+DISARM_SETTLE_S = 0.25
 
 
 def velocity_world_setpoint(
@@ -203,7 +220,13 @@ class CrazyfliePlant(Plant):
         self.cfg = config
         self.dt_s = float(dt_s)
         self._clock = clock or MonotonicClock()
-        self.fleet = Fleet(uris, names, config, self._clock)
+        self.fleet = Fleet(
+            uris,
+            names,
+            config,
+            self._clock,
+            notify=lambda n: self._notice(n.kind, n.agent, n.message),
+        )
         self.links = self.fleet.links
         self.source: StateSource = state_source or OnboardEstimate()
         self._airborne = False
@@ -321,10 +344,12 @@ class CrazyfliePlant(Plant):
         done: Callable[[Link], bool],
         resend_s: float,
         timeout_s: float,
-        failure: str,
+        failure: str | None,
         tries: int = 3,
-    ) -> None:
-        """Send to every link, wait until ``done`` for all, resend to laggards every ``resend_s``."""
+    ) -> list[Link]:
+        """Send to every link, wait until ``done`` for all, resend to laggards every ``resend_s``.
+        At the timeout, raise a PlantError with ``failure`` about the first laggard, or (``failure``
+        None) return the laggards; ``[]`` when all are done."""
         for lk in links:
             send(lk)
         start = self._now()
@@ -333,7 +358,7 @@ class CrazyfliePlant(Plant):
         while True:
             waiting = [lk for lk in links if not done(lk)]
             if not waiting:
-                return
+                return []
             now = self._now()
             lost = [lk for lk in waiting if not self.fleet.link_ok(lk, now)]
             if lost:
@@ -350,6 +375,8 @@ class CrazyfliePlant(Plant):
                     f"{describe_supervisor(info)}); reboot it"
                 )
             if now - start >= timeout_s:
+                if failure is None:
+                    return waiting
                 lk = waiting[0]
                 pose, info = self.fleet.telemetry(lk)
                 state = describe_supervisor(info)
@@ -467,22 +494,66 @@ class CrazyfliePlant(Plant):
             self._notify_stop()
             duration = self.cfg.land_duration_s
             reachable = self.fleet.reachable()
+            ends: dict[int, float] = {}  # when each landing trajectory ends (its last land)
+
+            def land(lk: Link) -> None:
+                lk.cf.high_level_commander.land(0.0, duration, yaw=None)
+                ends[lk.index] = self._now() + duration
+
             for lk in self.links:
                 if lk not in reachable:  # may still hear us: tell it too, but do not wait for it
-                    lk.cf.high_level_commander.land(0.0, duration, yaw=None)
+                    land(lk)
             self._until(
                 "landing",
                 reachable,
-                lambda lk: lk.cf.high_level_commander.land(0.0, duration, yaw=None),
+                land,
                 lambda lk: self._landed(lk),
                 duration + 1.0,
                 2.0 * duration + 3.0,
                 "did not land (z {z:.2f} m, supervisor {state})",
             )
+            self._stop_on_ground(reachable, ends)
             self._airborne = False
+            # down and stopped by the commander: an emergency stop has nothing left to stop
+            self._may_spin = len(reachable) < len(self.links)
         except KeyboardInterrupt:
             self._stop_motors()  # a second Ctrl-C while landing: stop now
             raise
+
+    def _stop_on_ground(self, links: Sequence[Link], ends: dict[int, float]) -> None:
+        """Stop the motors of landed vehicles by the commander, before anything closes the link.
+
+        Waits until each landing trajectory has ended (the vehicle is on the ground: its last
+        setpoint is z = 0), then sends the high-level stop (the planner goes idle and the firmware's
+        setpoints become null ones: the motors stop, no setpoint times out, nothing locks), resent
+        until the motor log shows every motor at or below idle; without a motor log, waits
+        ``MOTOR_STOP_SETTLE_S``. Raises PlantError if a vehicle's motors still run after
+        ``MOTOR_STOP_TIMEOUT_S``.
+        """
+        down = [lk for lk in links if not self.fleet.telemetry(lk)[1] & (BIT_LOCKED | BIT_CRASHED)]
+        if not down:
+            return
+        self._clock.sleep_until(max(ends.get(lk.index, -math.inf) for lk in down))
+        since = self._now()
+
+        def stopped(lk: Link) -> bool:
+            if self.fleet.telemetry(lk)[1] & (BIT_LOCKED | BIT_CRASHED):
+                return True  # locked: the firmware holds its motors off
+            running, heard_s = self.fleet.motors(lk)
+            if running is None:
+                return self._now() >= since + MOTOR_STOP_SETTLE_S
+            return heard_s > since and not running
+
+        self._until(
+            "the stop after landing",
+            down,
+            lambda lk: lk.cf.high_level_commander.stop(),
+            stopped,
+            0.3,
+            MOTOR_STOP_TIMEOUT_S,
+            "still runs its motors after landing (supervisor {state}); stop it by hand "
+            "(its battery)",
+        )
 
     def _landed(self, lk: Link) -> bool:
         (_, _, z, _), info = self.fleet.telemetry(lk)
@@ -498,15 +569,43 @@ class CrazyfliePlant(Plant):
             lambda: all(not self.fleet.telemetry(lk)[1] & BIT_FLYING for lk in links), 4.0
         )
         links = [lk for lk in links if not self.fleet.telemetry(lk)[1] & BIT_FLYING]
+
+        def info(lk: Link) -> int:
+            return self.fleet.telemetry(lk)[1]
+
+        def send(lk: Link) -> None:
+            lk.cf.supervisor.send_arming_request(False)
+
+        # A vehicle that arms itself (auto-arming firmware) takes the request and arms itself
+        # again at once: tell it, but do not wait for it. Its supervisor first resets after the
+        # landing (which disarms, and it arms itself again): ask once that is over, so that the
+        # answer is not a race with it.
+        auto = [lk for lk in links if info(lk) & BIT_AUTO_ARMED]
+        if auto:
+            self._clock.sleep_until(self._now() + DISARM_SETTLE_S)
+        for lk in auto:
+            send(lk)
+        others = [lk for lk in links if lk not in auto]
         self._until(
-            "disarm",
-            links,
-            lambda lk: lk.cf.supervisor.send_arming_request(False),
-            lambda lk: not self.fleet.telemetry(lk)[1] & BIT_ARMED,
-            0.3,
-            2.0,
-            "did not disarm (supervisor {state})",
+            "disarm", others, send, lambda lk: not info(lk) & BIT_ARMED, 0.3, DISARM_TIMEOUT_S, None
         )
+        if auto or any(lk.log_plan.legacy_supervisor for lk in others):
+            self._clock.sleep_until(self._now() + DISARM_SETTLE_S)  # re-armed by itself?
+        for lk in links:
+            if info(lk) & BIT_ARMED:
+                why = (
+                    "its firmware arms itself (auto-arm) and armed again after the disarm request"
+                    if info(lk) & BIT_AUTO_ARMED
+                    else f"it did not take the disarm request within {DISARM_TIMEOUT_S:g} s"
+                )
+                self._notice(
+                    "still_armed",
+                    lk.index,
+                    f"{lk.label()} stays armed after landing (supervisor "
+                    f"{describe_supervisor(info(lk))}): {why}; its motors are stopped and "
+                    "flightlab sends it no more setpoints, but any setpoint would start them: take "
+                    "its battery out before handling it",
+                )
         self._may_spin = False
 
     def _stop_motors(self) -> None:
