@@ -289,6 +289,7 @@ def cmd_fly(args: argparse.Namespace) -> int:
             progress=progress,
             telemetry=telemetry,
             preflight=preflight,
+            warn=lambda message: print(f"flightlab: warning: {message}", file=sys.stderr),
         )
     _print_summary(result.summary, run_dir)
     if telemetry.path is not None:
@@ -410,6 +411,14 @@ def cmd_vcf(args: argparse.Namespace) -> int:
         raise ConfigError("--count", f"must be at most {MAX_AGENTS} (a mission's most agents)")
     if args.fault_agent is not None and not 0 <= args.fault_agent < count:
         raise ConfigError("--fault-agent", f"must name one of the {count} vehicles (0-based)")
+    if args.start_offset is not None:
+        if args.fault_agent is None:
+            raise ConfigError("--start-offset", "needs --fault-agent: the vehicle to move")
+        starts = (
+            [tuple(s) for s in starts] if starts else [(0.0, 0.5 * k, 0.0) for k in range(count)]
+        )
+        x, y, yaw = starts[args.fault_agent]
+        starts[args.fault_agent] = (x + args.start_offset[0], y + args.start_offset[1], yaw)
     try:
         faults = vcf.VcfFaults(
             loss=args.loss,
@@ -424,26 +433,19 @@ def cmd_vcf(args: argparse.Namespace) -> int:
             battery_start_v=args.battery_start,
             battery_drain_v_per_s=args.battery_drain,
             seed=args.seed,
+            missing_log=tuple(v.strip() for v in (args.no_log or "").split(",") if v.strip()),
+        )
+        vehicles = vcf.vehicles_for(
+            count,
+            starts,
+            names,
+            faults,
+            args.fault_agent,
+            protocol_version=args.protocol_version,
+            auto_arm=args.auto_arm,
         )
     except ValueError as err:
         raise ConfigError("vcf", str(err)) from None
-    if args.start_offset is not None:
-        if args.fault_agent is None:
-            raise ConfigError("--start-offset", "needs --fault-agent: the vehicle to move")
-        starts = (
-            [tuple(s) for s in starts] if starts else [(0.0, 0.5 * k, 0.0) for k in range(count)]
-        )
-        x, y, yaw = starts[args.fault_agent]
-        starts[args.fault_agent] = (x + args.start_offset[0], y + args.start_offset[1], yaw)
-    vehicles = vcf.vehicles_for(
-        count,
-        starts,
-        names,
-        faults,
-        args.fault_agent,
-        protocol_version=args.protocol_version,
-        auto_arm=args.auto_arm,
-    )
     try:
         server = vcf.VcfServer(vehicles, host=args.host, port=args.port)
         server.start()
@@ -852,6 +854,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--battery-drain", type=_nonneg_float, default=0.001, help="drain in flight, V/s (0.001)"
     )
     vcf_p.add_argument("--seed", type=_seed, default=0, help="seed of the loss draws (0)")
+    vcf_p.add_argument(
+        "--no-log",
+        metavar="VARS",
+        help="a firmware build without these log groups or variables, comma-separated "
+        "(pm.vbat,kalman)",
+    )
     vcf_p.add_argument(
         "--truth",
         metavar="zenoh[:ENDPOINT]",

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Literal
 
@@ -39,13 +40,15 @@ def run_flight(
     starts: StartsFn | None = None,
     telemetry: FlightTelemetry | None = None,
     preflight: dict | None = None,
+    warn: Callable[[str], None] | None = None,
 ) -> FlightResult:
     """Fly ``mission`` on ``plant`` and leave ``mission.json``, records and ``summary.json``.
 
     ``telemetry`` (default: none) is shown every tick; the caller opens and closes it
     (:func:`flightlab.telemetry.open_flight_telemetry`). ``preflight`` (the checklist that
     cleared the flight, or that it was skipped) goes into the records' meta, an event and the
-    summary.
+    summary. ``warn`` gets each of the plant's notices once, as it is recorded (the command
+    line prints them).
     """
     clock = clock or MonotonicClock()
     chain = chain or build_chain(mission)
@@ -85,6 +88,7 @@ def run_flight(
         progress=progress,
         starts=starts,
         telemetry=telemetry,
+        warn=warn,
     )
     try:
         extra = {} if preflight is None else {"preflight": preflight}
@@ -100,6 +104,7 @@ def run_flight(
             run_dir=str(run_dir),
             plant=plant.stats(),
             **({} if preflight is None else {"preflight": preflight}),
+            warnings=loop.warnings,
         )
         write_json_atomic(run_dir / "summary.json", summary)
         raise
