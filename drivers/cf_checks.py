@@ -38,23 +38,25 @@ import numpy as np
 from cflib.crazyflie.log import LogConfig
 
 from drivers.cf_link import Fleet, Link
-from drivers.crazyflie import BIT_ARMED, BIT_CRASHED, BIT_LOCKED, BIT_TUMBLED, describe_supervisor
+from drivers.cf_log import (
+    BATTERY,
+    BIT_ARMED,
+    BIT_CRASHED,
+    BIT_LOCKED,
+    BIT_TUMBLED,
+    SIGNALS,
+    TELEMETRY,
+    VARIANCES,
+    LogPlan,
+    describe_supervisor,
+    lacking,
+    plan_log,
+)
+from drivers.mocap_checks import mocap_body_checks, open_mocap
 from flightlab.checklist.report import FAIL, PASS, SKIP, WARN, Check, graded
 from flightlab.clock import Clock
 from flightlab.mission import Mission
 from flightlab.settings.checklist import ChecklistConfig
-
-#: Log variables the plant cannot fly without.
-REQUIRED = ("stateEstimate.x", "stateEstimate.y", "stateEstimate.z", "stateEstimate.yaw")
-#: Log variables whose absence disables a check or a watchdog limit: what goes unmonitored.
-OPTIONAL = {
-    "supervisor.info": "the supervisor's state (arming, locks, flying) is not read",
-    "pm.vbat": "the battery is not monitored (watchdog.battery_* and the battery check are off)",
-    "kalman.varPX": "the estimate's settling is not checked",
-    "kalman.varPY": "the estimate's settling is not checked",
-    "kalman.varPZ": "the estimate's settling is not checked",
-}
-VARIANCES = ("kalman.varPX", "kalman.varPY", "kalman.varPZ")
 
 
 @dataclass
@@ -113,13 +115,14 @@ def vehicle_checks(
         source = None
         try:
             if mocap is not None:
-                source = _open_mocap(mission, clock, mocap)
+                source = open_mocap(mission, clock, mocap)
             clock.sleep_until(clock.now() + cfg.link.window_s)
             now = clock.now()
             for lk in flying:
                 out[lk.index] += _measured(mission, cfg, lk, watches[lk.index])
             if source is not None:
-                mocap_checks = _mocap_checks(mission, cfg, source, flying, watches, now)
+                own = {i: _last_pose(w) for i, w in watches.items()}
+                mocap_checks = mocap_body_checks(mission, cfg, source, flying, own, now)
             for lk in flying:  # the supervisor's answers arrive in the telemetry block
                 out[lk.index] += _arm_checks(fleet, lk, cfg, watches[lk.index])
         finally:
@@ -158,37 +161,54 @@ def _not_run(name: str, failed: str, cfg: ChecklistConfig, mocap: str | None) ->
     ]
 
 
-def _firmware(lk: Link) -> tuple[Check, bool]:
+def _logged(lk: Link) -> Callable[[str], bool]:
     toc = lk.cf.log.toc
+    return lambda name: toc.get_element_by_complete_name(name) is not None
+
+
+def _firmware(lk: Link) -> tuple[Check, bool]:
+    """What the vehicle logs, against what the plant reads (:data:`drivers.cf_link.SIGNALS`): a
+    required signal it logs none of fails; an optional one, or a fallback that sees less, warns."""
+    logged = _logged(lk)
+    plan = plan_log(logged)
+    lk.log_plan = plan
     version = lk.cf.platform.get_protocol_version()
-    missing = [v for v in REQUIRED if toc.get_element_by_complete_name(v) is None]
-    gone = [v for v in OPTIONAL if toc.get_element_by_complete_name(v) is None]
-    needed = "stateEstimate x, y, z, yaw logged"
-    if missing:
+    needed = "logs " + ", ".join(s.name for s in SIGNALS if s.required)
+    absent = [s for s in SIGNALS if s.name not in plan.used]
+    refused = [s for s in absent if s.required]
+    if refused:
         return (
             Check(
                 f"{lk.name}.firmware",
-                f"protocol {version}; no {', '.join(missing)}",
+                f"protocol {version}; no {', '.join(s.name for s in refused)}",
                 needed,
                 FAIL,
-                f"the firmware does not log {', '.join(missing)}, which the plant reads; flash "
-                "a firmware with the Kalman or complementary estimator's stateEstimate group",
+                "; ".join(
+                    f"it does not log {lacking(s, logged)}, which flightlab needs for {s.use}"
+                    for s in refused
+                )
+                + "; check the vehicle's firmware build",
             ),
             False,
         )
-    if gone:
-        what = sorted({OPTIONAL[v] for v in gone})
+    fallback = [
+        s for s in SIGNALS if s.fallback and plan.used.get(s.name, s.choices[0]) != s.choices[0]
+    ]
+    if absent or fallback:
+        notes = [f"no {lacking(s, logged)}: {s.use}" for s in absent]
+        notes += [f"{s.name} from the legacy variables: {s.fallback}" for s in fallback]
+        gone = ", ".join([s.name for s in absent] + [f"{s.name} (legacy)" for s in fallback])
         return (
             Check(
                 f"{lk.name}.firmware",
-                f"protocol {version}; no {', '.join(gone)}",
-                needed + "; optional: " + ", ".join(OPTIONAL),
+                f"protocol {version}; no {gone}",
+                needed,
                 WARN,
-                "; ".join(what),
+                "; ".join(notes),
             ),
             True,
         )
-    return Check(f"{lk.name}.firmware", f"protocol {version}; all variables", needed, PASS), True
+    return Check(f"{lk.name}.firmware", f"protocol {version}; every variable", needed, PASS), True
 
 
 def _reset_estimators(fleet: Fleet, links: Sequence[Link]) -> None:
@@ -201,29 +221,29 @@ def _reset_estimators(fleet: Fleet, links: Sequence[Link]) -> None:
 
 
 def _watch(fleet: Fleet, links: Sequence[Link], watches: dict[int, _Watch]) -> list[LogConfig]:
-    """Start one telemetry block (pose, battery, supervisor) at ``crazyflie.log_period_ms`` and
-    one variance block (100 ms) per vehicle, and record the echo latency."""
+    """Start one telemetry block (the plant's: pose, battery, supervisor) at
+    ``crazyflie.log_period_ms`` and one variance block (100 ms) per vehicle, and record the echo
+    latency."""
     configs = []
     for lk in links:
         w = watches[lk.index]
-        toc = lk.cf.log.toc
-        has = [v for v in (*REQUIRED, "pm.vbat") if toc.get_element_by_complete_name(v)]
+        plan: LogPlan = lk.log_plan
         conf = LogConfig(name="flightlab-checklist", period_in_ms=fleet.cfg.log_period_ms)
-        for v in has:
-            conf.add_variable(v, "float")
-        if toc.get_element_by_complete_name("supervisor.info") is not None:
-            conf.add_variable("supervisor.info", "uint16_t")
+        for name, fetch in plan.variables(TELEMETRY):
+            conf.add_variable(name, fetch)
         conf.data_received_cb.add_callback(
-            lambda _ts, data, _c, w=w: _on_pose(w, fleet.now(), data)
+            lambda _ts, data, _c, w=w, plan=plan: _on_pose(w, plan, fleet.now(), data)
         )
         lk.cf.log.add_config(conf)
         conf.start()
         configs.append(conf)
-        if all(toc.get_element_by_complete_name(v) is not None for v in VARIANCES):
+        if VARIANCES.name in plan.used:
             var = LogConfig(name="flightlab-checklist-var", period_in_ms=100)
-            for v in VARIANCES:
-                var.add_variable(v, "float")
-            var.data_received_cb.add_callback(lambda _ts, data, _c, w=w: _on_variance(w, data))
+            for name, fetch in plan.variables([VARIANCES]):
+                var.add_variable(name, fetch)
+            var.data_received_cb.add_callback(
+                lambda _ts, data, _c, w=w, plan=plan: _on_variance(w, plan, data)
+            )
             lk.cf.log.add_config(var)
             var.start()
             configs.append(var)
@@ -233,19 +253,22 @@ def _watch(fleet: Fleet, links: Sequence[Link], watches: dict[int, _Watch]) -> l
     return configs
 
 
-def _on_pose(w: _Watch, rx_s: float, data: dict) -> None:
+def _on_pose(w: _Watch, plan: LogPlan, rx_s: float, data: dict) -> None:
+    pose = plan.pose(data)
+    vbat = plan.battery_v(data)
+    info = plan.supervisor_info(data)
     with w.lock:
         w.rx_s.append(rx_s)
-        w.pose.append(tuple(float(data[v]) for v in REQUIRED))  # type: ignore[arg-type]
-        if "pm.vbat" in data:
-            w.vbat.append(float(data["pm.vbat"]))
-        if "supervisor.info" in data:
-            w.info = int(data["supervisor.info"])
+        w.pose.append(pose)
+        if not math.isnan(vbat):
+            w.vbat.append(vbat)
+        w.info = info
 
 
-def _on_variance(w: _Watch, data: dict) -> None:
+def _on_variance(w: _Watch, plan: LogPlan, data: dict) -> None:
+    values = tuple(float(data[n]) for n, _ in plan.used[VARIANCES.name])
     with w.lock:
-        w.variances.append(tuple(float(data[v]) for v in VARIANCES))  # type: ignore[arg-type]
+        w.variances.append(values)  # type: ignore[arg-type]
 
 
 def _append(w: _Watch, values: list, value: float) -> None:
@@ -267,7 +290,13 @@ def _measured(mission: Mission, cfg: ChecklistConfig, lk: Link, w: _Watch) -> li
     # supervisor
     if info is None:
         out.append(
-            Check(f"{n}.supervisor", "not logged", "not locked", WARN, OPTIONAL["supervisor.info"])
+            Check(
+                f"{n}.supervisor",
+                "no telemetry",
+                "not locked",
+                FAIL,
+                "no telemetry arrived in the window: check the link",
+            )
         )
     elif info & (BIT_LOCKED | BIT_CRASHED | BIT_TUMBLED):
         out.append(
@@ -285,9 +314,7 @@ def _measured(mission: Mission, cfg: ChecklistConfig, lk: Link, w: _Watch) -> li
     floor = mission.watchdog.battery_warn_v
     margin = cfg.battery_margin_v
     if not vbat:
-        out.append(
-            Check(f"{n}.battery", "not logged", f">= {floor:.2f} V", WARN, OPTIONAL["pm.vbat"])
-        )
+        out.append(Check(f"{n}.battery", "not logged", f">= {floor:.2f} V", WARN, BATTERY.use))
     else:
         v = float(np.median(vbat))
         out.append(
@@ -495,92 +522,9 @@ def _estop(fleet: Fleet, lk: Link, w: _Watch) -> Check:
     )
 
 
-# -- mocap --------------------------------------------------------------------------------------
-def _open_mocap(mission: Mission, clock: Clock, mocap: str):  # noqa: ANN202
-    from drivers.mocap import MocapSource
-    from drivers.zenoh_session import parse_mocap_flag
-
-    source = MocapSource.from_mission(mission, clock, parse_mocap_flag(mocap))
-    source.open()
-    return source
-
-
-def _mocap_checks(
-    mission: Mission,
-    cfg: ChecklistConfig,
-    source,  # noqa: ANN001
-    links: Sequence[Link],
-    watches: dict[int, _Watch],
-    now: float,
-) -> list[Check]:
-    mc = cfg.mocap
-    lo, hi = mc.rate_hz
-    state, stamp = source.latest()
-    out = []
-    for i, body in enumerate(source.bodies):
-        b = f"mocap.{body}"
-        with source.lock:
-            received = source.health[i].received
-            hz, jitter = source.health[i].rate(now)
-        if received == 0:
-            out.append(
-                Check(
-                    f"{b}.tracked",
-                    "no pose",
-                    "tracked",
-                    FAIL,
-                    f"no pose of body {body} on {mission.mocap.key_of(body)}: check the "
-                    "publisher, the endpoint (--mocap zenoh:ENDPOINT) and mocap.bodies",
-                )
-            )
-            continue
-        out.append(Check(f"{b}.tracked", f"{received} poses", "tracked", PASS))
-        out.append(
-            graded(
-                f"{b}.rate",
-                hz,
-                f"{hz:.0f} Hz",
-                fail_if=not lo <= hz <= hi,
-                warn_if=False,
-                threshold=f"{lo:g}-{hi:g} Hz",
-                fix=f"body {body} streams at {hz:.0f} Hz: check the mocap system's rate and "
-                "that the body is visible to enough cameras",
-            )
-        )
-        jit = math.nan if math.isnan(jitter) else jitter * 1e3
-        out.append(
-            graded(
-                f"{b}.jitter",
-                jit,
-                "n/a" if math.isnan(jit) else f"{jit:.1f} ms",
-                fail_if=False,
-                warn_if=not jit <= mc.jitter_warn_ms,
-                threshold=f"<= {mc.jitter_warn_ms:g} ms",
-                fix="the poses arrive unevenly: check the network between the mocap host and "
-                "this machine",
-            )
-        )
-        lk = next((x for x in links if x.index == i), None)
-        if lk is None:
-            continue
-        with watches[i].lock:
-            own = watches[i].pose[-1] if watches[i].pose else None
-        if own is None:
-            continue
-        d = float(math.hypot(state[i, 0] - own[0], state[i, 1] - own[1]))
-        out.append(
-            graded(
-                f"{b}.agree",
-                d,
-                f"{d * 100:.1f} cm from {lk.name}'s estimate",
-                fail_if=not d <= mc.agree_max_m,
-                warn_if=False,
-                threshold=f"<= {mc.agree_max_m * 100:g} cm",
-                fix=f"body {body} is not where {lk.name} thinks it is: a swapped or mislabelled "
-                "body (mocap.bodies), or an estimate that is not fusing the mocap",
-            )
-        )
-    return out
+def _last_pose(w: _Watch) -> tuple[float, ...] | None:
+    with w.lock:
+        return w.pose[-1] if w.pose else None
 
 
 def _quietly(f: Callable[[], object]) -> None:

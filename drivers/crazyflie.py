@@ -68,43 +68,33 @@ import logging
 import math
 import threading
 from collections.abc import Callable, Sequence
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
-from drivers.cf_link import MOTOR_STOP_SETTLE_S, Fleet, Link
+from drivers.cf_link import Fleet, Link
+from drivers.cf_log import (
+    BIT_ARMED,
+    BIT_AUTO_ARMED,
+    BIT_CRASHED,
+    BIT_FLYING,
+    BIT_LOCKED,
+    BIT_TUMBLED,
+    MOTOR_STOP_SETTLE_S,
+    describe_supervisor,
+)
+from drivers.cf_state import OnboardEstimate, StateSource
 from flightlab import dynamics
 from flightlab.clock import Clock, MonotonicClock
 from flightlab.errors import ConfigError, PlantError
 from flightlab.mission import Mission
-from flightlab.plant import Health, HealthReport, Observation, Plant
+from flightlab.plant import Health, Observation, Plant
 from flightlab.settings.plant import CrazyflieConfig
 
 # cflib reports link errors through logging; the plant turns them into health and errors, so keep
 # them off stderr unless the application configures logging itself.
 logging.getLogger("cflib").addHandler(logging.NullHandler())
 
-#: Supervisor bitfield bits (``supervisor.info``).
-BIT_ARMED = 1 << 1
-BIT_AUTO_ARMED = 1 << 2
-BIT_FLYING = 1 << 4
-BIT_TUMBLED = 1 << 5
-BIT_LOCKED = 1 << 6
-BIT_CRASHED = 1 << 7
-BIT_HL_FINISHED = 1 << 9
-BIT_NAMES = (
-    "can be armed",
-    "armed",
-    "auto-armed",
-    "can fly",
-    "flying",
-    "tumbled",
-    "locked",
-    "crashed",
-    "high-level commander active",
-    "trajectory finished",
-    "high-level commander disabled",
-)
 #: How long the last streamed setpoint stays valid after notify-setpoint-stop, ms.
 NOTIFY_STOP_VALID_MS = 500
 #: A landed vehicle is below this height, m.
@@ -132,69 +122,6 @@ def velocity_world_setpoint(
     sinc = 1.0 - half * half / 6.0 if abs(half) < 1e-4 else math.sin(half) / half
     speed = v_m_s * sinc
     return speed * math.cos(theta_rad + half), speed * math.sin(theta_rad + half)
-
-
-def describe_supervisor(info: int) -> str:
-    """The supervisor bitfield in words, for messages: ``0x001a (armed, can fly, flying)``."""
-    words = [name for bit, name in enumerate(BIT_NAMES) if info >> bit & 1]
-    return f"0x{info:04x} ({', '.join(words) or 'nothing set'})"
-
-
-class StateSource(Protocol):
-    """Where the agents' poses come from: the on-board estimate (:class:`OnboardEstimate`) or
-    motion capture (:class:`drivers.mocap.MocapSource`).
-
-    ``start`` runs once the links are connected (before arming) and may refuse the flight with a
-    :class:`PlantError`. ``latest()`` returns poses ``(N, 3)`` of ``(x_m, y_m, theta_rad)`` and,
-    per agent, the plant clock time at which each was measured, s (``-inf`` before the first
-    measurement). ``status(now)`` says per agent whether the estimate is trusted ``(N,)`` and
-    what the watchdog should hear (:class:`~flightlab.plant.HealthReport`). ``stats()`` gives
-    plain-data counts for the flight's records (empty where there are none).
-    """
-
-    def start(self, plant: CrazyfliePlant) -> None: ...
-
-    def latest(self) -> tuple[np.ndarray, np.ndarray]: ...
-
-    def status(self, now: float) -> tuple[np.ndarray, tuple[HealthReport, ...]]: ...
-
-    def stats(self) -> dict[str, Any]: ...
-
-    def stop(self) -> None: ...
-
-
-class OnboardEstimate:
-    """Poses from each vehicle's own state estimate (``stateEstimate.*`` in the telemetry block)."""
-
-    def __init__(self) -> None:
-        self._links: list[Link] = []
-
-    def start(self, plant: CrazyfliePlant) -> None:
-        """Read from ``plant``'s links (their telemetry is already streaming)."""
-        self._links = plant.links
-
-    def latest(self) -> tuple[np.ndarray, np.ndarray]:
-        """Latest poses ``(N, 3)`` and their measurement times ``(N,)`` on the plant clock, s."""
-        n = len(self._links)
-        state = np.full((n, 3), np.nan)
-        stamp = np.full(n, -np.inf)
-        for i, link in enumerate(self._links):
-            with link.lock:
-                x, y, _, yaw = link.pose
-                state[i] = (x, y, yaw)
-                stamp[i] = link.stamp_s
-        return state, stamp
-
-    def status(self, now: float) -> tuple[np.ndarray, tuple[HealthReport, ...]]:
-        """Every estimate trusted (the firmware's own checks show as its supervisor state)."""
-        return np.ones(len(self._links), bool), ()
-
-    def stats(self) -> dict[str, Any]:
-        """Nothing to count beyond the plant's own telemetry."""
-        return {}
-
-    def stop(self) -> None:
-        """Nothing to release: the telemetry belongs to the plant."""
 
 
 class CrazyfliePlant(Plant):

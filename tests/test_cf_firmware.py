@@ -12,7 +12,10 @@ import struct
 
 import pytest
 
-from drivers.cf_link import (
+from drivers.cf_log import (
+    BIT_ARMED,
+    BIT_FLYING,
+    BIT_TUMBLED,
     POSITION,
     SIGNALS,
     SUPERVISOR,
@@ -21,7 +24,6 @@ from drivers.cf_link import (
     lacking,
     plan_log,
 )
-from drivers.crazyflie import BIT_ARMED, BIT_FLYING, BIT_TUMBLED
 from drivers.vcf import SupervisorState, VcfFaults, VirtualCrazyflie
 from drivers.vcf.crtp import LOG_MAX_PAYLOAD, PORT_GENERIC, PORT_HL, PORT_PLATFORM, PORT_SUPERVISOR
 from flightlab import errors
