@@ -336,7 +336,14 @@ def cmd_vcf(args: argparse.Namespace) -> int:
             estimate_drift_m_s=args.estimate_drift,
             battery_start_v=args.battery_start,
             battery_drain_v_per_s=args.battery_drain,
+            clock_rate=args.clock_rate,
+            estimator_reset_at_s=args.estimator_reset_at,
             seed=args.seed,
+        )
+        tracking = (
+            vcf.EXACT_TRACKING
+            if args.exact_tracking
+            else vcf.VcfTracking(args.velocity_gain, args.velocity_tau, args.height_tau)
         )
     except ValueError as err:
         raise ConfigError("vcf", str(err)) from None
@@ -348,6 +355,7 @@ def cmd_vcf(args: argparse.Namespace) -> int:
         args.fault_agent,
         protocol_version=args.protocol_version,
         auto_arm=args.auto_arm,
+        tracking=tracking,
     )
     try:
         server = vcf.VcfServer(vehicles, host=args.host, port=args.port)
@@ -722,6 +730,45 @@ def build_parser() -> argparse.ArgumentParser:
     )
     vcf_p.add_argument(
         "--battery-drain", type=_nonneg_float, default=0.001, help="drain in flight, V/s (0.001)"
+    )
+    vcf_p.add_argument(
+        "--clock-rate",
+        type=_nonneg_float,
+        default=1.0,
+        metavar="RATE",
+        help="the log timestamps' clock runs at RATE x the host's (1; 0.983: 1.7 %% slow)",
+    )
+    vcf_p.add_argument(
+        "--estimator-reset-at",
+        type=_nonneg_float,
+        metavar="S",
+        help="S s after take-off the estimator resets itself: the estimate jumps to "
+        "kalman.initialX/Y/Z (no tumble reported)",
+    )
+    vcf_p.add_argument(
+        "--velocity-gain",
+        type=_nonneg_float,
+        default=0.9,
+        help="share of a commanded velocity the vehicle reaches (0.9, fitted to the firmware)",
+    )
+    vcf_p.add_argument(
+        "--velocity-tau",
+        type=_nonneg_float,
+        default=0.2,
+        metavar="S",
+        help="time constant of the velocity's first-order lag, s (0.2)",
+    )
+    vcf_p.add_argument(
+        "--height-tau",
+        type=_nonneg_float,
+        default=0.15,
+        metavar="S",
+        help="time constant of the height's lag, s (0.15)",
+    )
+    vcf_p.add_argument(
+        "--exact-tracking",
+        action="store_true",
+        help="track velocity setpoints exactly (the sim's unicycle) instead",
     )
     vcf_p.add_argument("--seed", type=_seed, default=0, help="seed of the loss draws (0)")
     vcf_p.add_argument(

@@ -19,7 +19,7 @@ import pytest
 import yaml
 
 from drivers import create_plant
-from drivers.vcf import SupervisorState, VcfFaults, VcfServer, vehicles_for
+from drivers.vcf import EXACT_TRACKING, SupervisorState, VcfFaults, VcfServer, vehicles_for
 from flightlab import dynamics, errors
 from flightlab.cli import main
 from flightlab.mission import load_mission
@@ -35,14 +35,21 @@ FAST = {
     "land_duration_s": 0.3,
     "connect_timeout_s": 5.0,
 }
-#: Position tolerance between a crazyflie run and the sim run of the same mission and seed, m:
-#: 95 % of a run's positions lie within SIM_MATCH_P95_M of the sim's path (same agent, same
-#: episode), every one within SIM_MATCH_MAX_M. Both integrate the same exact arcs; the real-time
-#: loop's tick jitter and the telemetry's age (10 ms log period) shift *when* a vehicle gets
-#: somewhere, which compared step by step showed as up to 5 cm on an idle machine (a time shift,
-#: not a different path); the timing itself is checked by the episode lengths (within 3 %).
+#: Position tolerance between a crazyflie run on vcfs that track exactly (``EXACT_TRACKING``) and
+#: the sim run of the same mission and seed, m: 95 % of a run's positions lie within
+#: SIM_MATCH_P95_M of the sim's path (same agent, same episode), every one within SIM_MATCH_MAX_M.
+#: Both integrate the same exact arcs; the real-time loop's tick jitter and the telemetry's age
+#: (10 ms log period) shift *when* a vehicle gets somewhere, which compared step by step showed as
+#: up to 5 cm on an idle machine (a time shift, not a different path).
 SIM_MATCH_P95_M = 0.03
 SIM_MATCH_MAX_M = 0.15
+#: The vcf's default tracking model (the firmware's: 0.9 of a commanded velocity, with a lag)
+#: against the sim. The firmware itself (SITL, measured 2026-12) flew the shipped missions'
+#: episodes 13.5 % and 20 % longer than the sim, 5.0 and 6.1 cm p95 from the sim's path; these
+#: bounds admit those figures with a margin, and reject exact tracking (length ratio 1.00).
+FIRMWARE_LENGTH_RATIO = (1.05, 1.25)
+FIRMWARE_P95_M = 0.08
+FIRMWARE_MAX_M = 0.15
 
 
 @pytest.fixture(autouse=True)
@@ -199,9 +206,10 @@ def test_velocity_world_mapping_ends_on_the_unicycle_arc():
 # -- end to end -------------------------------------------------------------------------------
 
 
-def test_obstacles_end_to_end_matches_the_sim(tmp_path):
-    """``fly missions/obstacles.yaml --backend crazyflie`` on two vcfs: the sim's flight, within
-    SIM_MATCH_M, with connect, arm, take-off, land and disarm seen on the vehicles."""
+def test_obstacles_end_to_end_flies_the_sims_flight_as_the_firmware_does(tmp_path):
+    """``fly missions/obstacles.yaml --backend crazyflie`` on two vcfs with the firmware's tracking:
+    the sim's flight within the firmware's bounds (FIRMWARE_*), with connect, arm, take-off, land
+    and disarm seen on the vehicles."""
     mission_path = ROOT / "missions" / "obstacles.yaml"
     server = start_vcf(load_mission(mission_path))
     try:
@@ -222,22 +230,30 @@ def test_obstacles_end_to_end_matches_the_sim(tmp_path):
         assert snap["battery_v"] < 4.15 and snap["params"]["stabilizer.estimator"] == 2
     sim_dir = fly_sim(mission_path, tmp_path, "--episodes", "1")
     d, cf_steps, sim_steps = compare_with_sim(run_dir, sim_dir)
-    p95, worst = assert_matches_sim(d)
+    p95, worst = float(np.percentile(d, 95)), float(d.max())
+    ratio = cf_steps[0] / sim_steps[0]
     print(
-        f"obstacles: wall {wall:.1f} s, steps {cf_steps} vs sim {sim_steps}, diff p95 {p95:.4f} m, max {worst:.4f} m"
+        f"obstacles, firmware tracking: wall {wall:.1f} s, steps {cf_steps} vs sim {sim_steps} "
+        f"(ratio {ratio:.3f}), from the sim's path p95 {p95:.4f} m, max {worst:.4f} m"
     )
-    assert abs(cf_steps[0] - sim_steps[0]) <= max(2, 0.03 * sim_steps[0])
+    lo, hi = FIRMWARE_LENGTH_RATIO
+    assert lo <= ratio <= hi, ratio
+    # the firmware's tracking is no disagreement with the commands to the estimate's checks
+    assert not {"estimate_bad", "estimate_motion", "estimate_jump"} & set(s["watchdog_trips"])
+    assert p95 < FIRMWARE_P95_M and worst < FIRMWARE_MAX_M, (p95, worst)
     rec = load_records(run_dir)
     age = rec.t_s[:, None] - rec.stamp
     assert np.all(age >= 0.0) and np.percentile(age, 99) < 0.1
 
 
-@pytest.mark.parametrize("mode", ["velocity_world"])
-def test_world_velocity_setpoints_fly_the_sims_flight_too(tmp_path, mode):
+@pytest.mark.parametrize("mode", ["hover", "velocity_world"])
+def test_exact_tracking_flies_the_sims_flight(tmp_path, mode):
+    """Vcfs that track exactly fly the sim's flight within SIM_MATCH_*: the timing and the
+    setpoint mapping add nothing to the firmware's own tracking."""
     path = write_mission(
         tmp_path, crazyflie={"setpoint_mode": mode}, episodes={"count": 1, "max_steps": 40}
     )
-    server = start_vcf(load_mission(path), landed_hysteresis_s=0.3)
+    server = start_vcf(load_mission(path), landed_hysteresis_s=0.3, tracking=EXACT_TRACKING)
     try:
         code, run_dir = fly(path, tmp_path, server.uris)
         z = [server.snapshot(k)["pose"][2] for k in range(2)]
@@ -437,7 +453,12 @@ def test_preflight_and_take_off_failures_abort_with_the_reason(tmp_path, faults,
 
 def test_ten_percent_packet_loss_still_flies_the_mission(tmp_path):
     path = write_mission(tmp_path, episodes={"count": 1, "max_steps": 40})
-    server = start_vcf(load_mission(path), VcfFaults(loss=0.1, seed=3), landed_hysteresis_s=0.3)
+    server = start_vcf(
+        load_mission(path),
+        VcfFaults(loss=0.1, seed=3),
+        landed_hysteresis_s=0.3,
+        tracking=EXACT_TRACKING,
+    )
     try:
         code, run_dir = fly(path, tmp_path, server.uris)
         snaps = [server.snapshot(k) for k in range(2)]

@@ -118,13 +118,13 @@ def test_three_processes_fly_the_obstacles_mission_on_mocap_and_match_the_sim(tm
     """vcf (with its truth on zenoh) | mocap publisher | flightlab fly: the vehicles, whose own
     estimates drift in flight, receive and fuse the external poses (the vcf says how many, and
     that the estimates stayed on the truth), and the flight matches --backend sim at the
-    Crazyflie bounds."""
+    Crazyflie bounds (the vcfs track exactly)."""
     path = write_mission(tmp_path, "obstacles", episodes={"count": 1, "max_steps": 400})
     truth, mocap = free_endpoint(), free_endpoint()
     cli = [PY, "-m", "flightlab.cli"]
     vcf = subprocess.Popen(
         [*cli, "vcf", "--mission", str(path), "--truth", f"zenoh:{truth}",
-         "--estimate-drift", "0.2"],
+         "--estimate-drift", "0.2", "--exact-tracking"],
         stdout=subprocess.PIPE, text=True, env=ENV,
     )  # fmt: skip
     vcf_out = ""

@@ -14,7 +14,7 @@ import struct
 import numpy as np
 import pytest
 
-from drivers.vcf import SupervisorState, VcfFaults, VirtualCrazyflie
+from drivers.vcf import EXACT_TRACKING, SupervisorState, VcfFaults, VirtualCrazyflie
 from drivers.vcf.crtp import (
     PORT_GENERIC,
     PORT_HL,
@@ -85,8 +85,8 @@ class Drive:
         assert self.v.pose[2] == pytest.approx(height)
 
 
-def test_hover_setpoints_fly_the_sims_unicycle_exactly():
-    d = Drive(start=(0.3, -0.2, 0.4))
+def test_exact_tracking_flies_the_sims_unicycle_exactly():
+    d = Drive(start=(0.3, -0.2, 0.4), tracking=EXACT_TRACKING)
     d.airborne()
     x = list(d.v.pose[:2]) + [d.v.pose[3]]
     dt = 0.05

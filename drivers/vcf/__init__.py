@@ -40,16 +40,22 @@ disarming while the supervisor still counts the vehicle as flying (2 s after the
 idle) locks it; an emergency stop, or a keepalive that stops after it was started (1 s), locks
 until a reboot; the battery drains while the motors run.
 
-Motion integrates the same unicycle model as the simulated plant
-(:func:`flightlab.dynamics.step_reference`, the exact arc): a hover setpoint ``(vx, 0, yaw rate,
-z)`` is the unicycle ``(v, omega) = (vx, radians(yaw rate))``, held from its arrival until the
-next one. The state is evaluated exactly at any instant, so logged states are the true state at
-their timestamps. High-level trajectories are smooth straight-line moves tracked perfectly.
+Motion tracks setpoints as the firmware does (:class:`VcfTracking`, fitted to the firmware's
+SITL): a hover setpoint ``(vx, vy, yaw rate, z)`` asks for a body-frame velocity, which the vehicle
+reaches to 0.9 with a first-order lag (0.2 s), turning at the yaw rate exactly; the height follows
+``z`` with its own lag. :data:`EXACT_TRACKING` flies the simulated plant's unicycle instead
+(:func:`flightlab.dynamics.step_reference`, the exact arc: ``(v, omega) = (vx, radians(yaw
+rate))``). Either is held from a setpoint's arrival until the next one and evaluated exactly at
+any instant, so logged states are the state at their timestamps. High-level trajectories are
+smooth straight-line moves tracked exactly; the controllers fly the estimate, so a vehicle whose
+estimate is off flies off by as much.
 
 Fault knobs (:class:`VcfFaults`, times in seconds after the vehicle first took off): packet loss on
 the high-rate streams, one-way latency, dying (power off: silence, motors off, socket closed),
 stopping answering (the downlink goes silent, the vehicle still obeys), a lock (as after a crash),
-a silent peer (never answers), no positioning system, and the battery.
+a silent peer (never answers), no positioning system, a drifting estimate, the estimator resetting
+itself (the estimate jumps to ``kalman.initialX/Y/Z``, no tumble reported), the rate of the clock
+that stamps the log packets, and the battery.
 
 Use in a test (ports are always picked by the OS)::
 
@@ -64,14 +70,16 @@ helpers), :mod:`drivers.vcf.firmware` (the firmware model), :mod:`drivers.vcf.ve
 services of one vehicle), :mod:`drivers.vcf.server` (UDP, the serving thread, the link faults).
 """
 
-from drivers.vcf.firmware import SupervisorState, VcfFaults
+from drivers.vcf.firmware import EXACT_TRACKING, SupervisorState, VcfFaults, VcfTracking
 from drivers.vcf.server import VcfServer, serve_until_interrupted
 from drivers.vcf.vehicle import VirtualCrazyflie, vehicles_for
 
 __all__ = [
+    "EXACT_TRACKING",
     "SupervisorState",
     "VcfFaults",
     "VcfServer",
+    "VcfTracking",
     "VirtualCrazyflie",
     "serve_until_interrupted",
     "vehicles_for",

@@ -1,7 +1,8 @@
 """The firmware behaviour of one virtual Crazyflie, without the radio protocol: the supervisor's
-states and the setpoint watchdog, setpoint priorities, high-level trajectories, the motion, the
-battery, the estimator's convergence and its fusion of external poses, the parameters and log
-variables, and the fault knobs. It is over 600 lines because these are one state machine whose
+states and the setpoint watchdog, setpoint priorities, high-level trajectories, the motion and
+the controllers' tracking of velocity and height, the battery, the estimator's convergence, its
+fusion of external poses and its resets, the parameters and log variables, and the fault knobs.
+It is over 600 lines because these are one state machine whose
 parts read each other's state every update (the supervisor the setpoints, the motion the
 supervisor, the estimate the motion); split, each part would reach into the others.
 
@@ -15,11 +16,12 @@ Example::
     fw.stream_setpoint(0.0, "hover", (0.3, 0.0, 0.0, 0.5))
     fw.run(0.01)                    # the motors follow the setpoint from here
     fw.run(0.5)
-    fw.pose                         # (0.147, 0.0, 0.48..., 0.0); fw.state is FLYING
+    fw.pose                         # (0.083..., 0.0, 0.48..., 0.0); fw.state is FLYING
 """
 
 from __future__ import annotations
 
+import cmath
 import enum
 import math
 from collections.abc import Callable, Sequence
@@ -37,8 +39,6 @@ IS_FLYING_HYSTERESIS_S = 2.0
 ESTOP_WATCHDOG_S = 1.0
 #: How often the supervisor runs, s.
 SUPERVISOR_PERIOD_S = 0.01
-#: Time constant of the height tracking of hover setpoints, s.
-HEIGHT_TAU_S = 0.15
 #: Time constant of the estimator's convergence after a reset (the variance decays), s.
 ESTIMATOR_TAU_S = 0.02
 #: Share of the innovation (external position minus estimate) an external pose or position
@@ -46,7 +46,6 @@ ESTIMATOR_TAU_S = 0.02
 EXT_POSE_GAIN = 0.5
 #: Gravity, m/s^2 (a vehicle whose motors stop in the air falls).
 GRAVITY = 9.81
-#: The banner of the link service's source channel (cflib asks for the protocol version on it).
 
 
 class SupervisorState(enum.Enum):
@@ -99,6 +98,13 @@ class VcfFaults:
     #: Battery voltage at power-on, V, and its drain while the motors run, V/s.
     battery_start_v: float = 4.15
     battery_drain_v_per_s: float = 0.001
+    #: The rate of the clock that stamps the log packets against the host's (0.983: 1.7 % slow,
+    #: as measured on the firmware's SITL); the firmware's own timing stays on the host's.
+    clock_rate: float = 1.0
+    #: The estimator resets itself at this time, as the Kalman filter does when its state leaves
+    #: its bounds (after a flip): the estimate jumps to ``kalman.initialX/Y/Z`` and stays offset
+    #: from the truth (but for external poses); the supervisor notices nothing (no tumble).
+    estimator_reset_at_s: float | None = None
     #: Seed of the loss draws.
     seed: int = 0
 
@@ -107,6 +113,47 @@ class VcfFaults:
             raise ValueError(f"loss must be in [0, 1), got {self.loss}")
         if self.latency_s < 0.0:
             raise ValueError(f"latency_s must be >= 0, got {self.latency_s}")
+        if not 0.5 <= self.clock_rate <= 2.0:
+            raise ValueError(f"clock_rate must be in [0.5, 2], got {self.clock_rate}")
+
+
+@dataclass(frozen=True)
+class VcfTracking:
+    """How a virtual Crazyflie's controllers track streamed setpoints. The defaults are fitted to
+    the firmware (SITL) flying the shipped missions: 0.9 of a commanded horizontal velocity
+    (0.27 m/s for 0.3), reached with a first-order lag. :data:`EXACT_TRACKING` flies the sim's
+    unicycle exactly.
+
+    The horizontal velocity (world frame) follows ``gain x`` the commanded one (a hover setpoint's
+    body-frame velocity turned by the yaw, or a world-frame velocity) with time constant
+    ``velocity_tau_s``; the yaw rate is tracked exactly; the height follows a hover setpoint's
+    ``z`` with time constant ``height_tau_s``. Both loops act on the estimate, so the truth ends
+    off by the estimate's error. High-level trajectories are tracked exactly (on the estimate).
+    """
+
+    velocity_gain: float = 0.9
+    velocity_tau_s: float = 0.2
+    height_tau_s: float = 0.15
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.velocity_gain <= 2.0:
+            raise ValueError(f"velocity_gain must be in (0, 2], got {self.velocity_gain}")
+        if not 0.0 <= self.velocity_tau_s <= 5.0:
+            raise ValueError(f"velocity_tau_s must be in [0, 5] s, got {self.velocity_tau_s}")
+        if not 0.0 <= self.height_tau_s <= 5.0:
+            raise ValueError(f"height_tau_s must be in [0, 5] s, got {self.height_tau_s}")
+
+
+#: The sim's unicycle, exactly: the commanded velocity at once (the height keeps its lag).
+EXACT_TRACKING = VcfTracking(velocity_gain=1.0, velocity_tau_s=0.0)
+
+
+def _arc(omega: float, t: float) -> complex:
+    """``integral_0^t exp(i omega s) ds``, also for ``omega`` near 0."""
+    a = omega * t
+    if abs(a) < 1e-4:
+        return t * complex(1.0 - a * a / 6.0, a / 2.0)
+    return (cmath.exp(1j * a) - 1.0) / (1j * omega)
 
 
 @dataclass(frozen=True)
@@ -154,7 +201,8 @@ class Firmware:
     ``start`` is the pose on the floor at power-on ``(x_m, y_m, yaw_rad)``. ``auto_arm`` arms the
     vehicle by itself after the pre-flight checks (as brushed Crazyflie 2.x firmware does); off,
     arming must be requested. ``landed_hysteresis_s`` is the firmware's 2 s before a vehicle with
-    idle motors is no longer "flying"; tests may shorten it.
+    idle motors is no longer "flying"; tests may shorten it. ``tracking`` is how the controllers
+    track setpoints (default: :class:`VcfTracking`, fitted to the firmware).
     """
 
     def __init__(
@@ -165,9 +213,11 @@ class Firmware:
         *,
         auto_arm: bool = False,
         landed_hysteresis_s: float = IS_FLYING_HYSTERESIS_S,
+        tracking: VcfTracking | None = None,
     ) -> None:
         self.name = name
         self.faults = faults or VcfFaults()
+        self.tracking = tracking or VcfTracking()
         self.auto_arm = bool(auto_arm)
         self.landed_hysteresis_s = float(landed_hysteresis_s)
         #: The pose on the floor at power-on ``(x_m, y_m, yaw_rad)``.
@@ -183,6 +233,8 @@ class Firmware:
         x, y, yaw = self.start_pose
         self._pose = [x, y, float(dynamics.wrap_angle(yaw))]
         self._z = 0.0
+        #: The horizontal velocity being flown, world frame, m/s (x + iy).
+        self._vel = 0j
         self._t_ref = now
         self._motion: tuple = ("rest",)
         self._state = SupervisorState.PREFLIGHT
@@ -201,11 +253,13 @@ class Firmware:
         self._dead = False
         self._next_supervisor_s = now
         self._ext_pose = [math.nan] * 7
-        #: The estimate's error (estimate minus truth), x and y, m; external poses correct it.
-        self._est_err = [0.0, 0.0]
+        #: The estimate's error (estimate minus truth), x, y and z, m; external poses correct x, y.
+        self._est_err = [0.0, 0.0, 0.0]
         #: External poses (or positions) received and fused by the estimator.
         self.ext_poses_used = 0
         self._estimator_reset_s = now
+        #: When the ``estimator_reset_at_s`` fault reset the estimate (None: not yet).
+        self.estimator_fault_s: float | None = None
         self._console: list[str] = []
         for p in self._params:
             p[4] = p[5]  # back to the default value
@@ -217,7 +271,7 @@ class Firmware:
         table: list[tuple[str, str, int, Callable[[], float]]] = [
             ("stateEstimate", "x", 7, lambda: s._pose[0] + s._est_err[0]),
             ("stateEstimate", "y", 7, lambda: s._pose[1] + s._est_err[1]),
-            ("stateEstimate", "z", 7, lambda: s._z),
+            ("stateEstimate", "z", 7, lambda: s._z + s._est_err[2]),
             ("stateEstimate", "yaw", 7, lambda: math.degrees(s._pose[2])),
             ("stateEstimate", "roll", 7, lambda: 0.0),
             ("stateEstimate", "pitch", 7, lambda: 0.0),
@@ -251,6 +305,9 @@ class Firmware:
             ("stabilizer", "stop", 0x08, 0),
             ("commander", "enHighLevel", 0x08, 1),
             ("kalman", "resetEstimation", 0x08, 0),
+            ("kalman", "initialX", 0x06, 0.0),
+            ("kalman", "initialY", 0x06, 0.0),
+            ("kalman", "initialZ", 0x06, 0.0),
             ("supervisor", "infdmp", 0x08, 0),
             ("pm", "lowVoltage", 0x06, 3.2),
             ("pm", "criticalLowVoltage", 0x06, 3.0),
@@ -298,6 +355,21 @@ class Firmware:
     def estimate(self) -> tuple[float, float]:
         """The on-board position estimate ``(x_m, y_m)`` (the truth plus the estimator's error)."""
         return (self._pose[0] + self._est_err[0], self._pose[1] + self._est_err[1])
+
+    @property
+    def estimate_pose(self) -> tuple[float, float, float, float]:
+        """The on-board estimate ``(x_m, y_m, z_m, yaw_rad)``: what the controllers fly on."""
+        e = self._est_err
+        return (self._pose[0] + e[0], self._pose[1] + e[1], self._z + e[2], self._pose[2])
+
+    @property
+    def velocity(self) -> tuple[float, float]:
+        """The horizontal velocity being flown, world frame ``(vx, vy)``, m/s."""
+        return (self._vel.real, self._vel.imag)
+
+    def clock_ms(self, now: float) -> int:
+        """The 24-bit millisecond counter that stamps log packets (``faults.clock_rate``)."""
+        return int(round((now - self.boot_s) * self.faults.clock_rate * 1000.0)) & 0xFFFFFF
 
     @property
     def param_values(self) -> dict[str, float]:
@@ -385,34 +457,64 @@ class Firmware:
             self._est_err[0] += self.faults.estimate_drift_m_s * dt
         m = self._motion
         kind = m[0]
-        x, y, yaw = self._pose
+        ex, ey, ez = self._est_err
         if kind == "hover":
             vx, vy, yawrate, z_sp = m[1:]
-            speed = math.hypot(vx, vy)
-            phi = math.atan2(vy, vx) if speed > 0.0 else 0.0
-            nx, ny, nth = dynamics.step_reference(x, y, yaw + phi, speed, yawrate, dt)
-            self._pose = [nx, ny, float(dynamics.wrap_angle(nth - phi))]
-            self._z = z_sp + (self._z - z_sp) * math.exp(-dt / HEIGHT_TAU_S)
+            self._fly(complex(vx, vy), yawrate, True, dt)
+            tau = self.tracking.height_tau_s
+            target = z_sp - ez  # the height loop flies the estimate to z_sp
+            decay = math.exp(-dt / tau) if tau > 0.0 else 0.0
+            self._z = max(0.0, target + (self._z - target) * decay)
         elif kind == "velocity":
             vx, vy, vz, yawrate = m[1:]
-            self._pose = [x + vx * dt, y + vy * dt, float(dynamics.wrap_angle(yaw + yawrate * dt))]
+            self._fly(complex(vx, vy), yawrate, False, dt)
             self._z = max(0.0, self._z + vz * dt)
-        elif kind == "position":
-            px, py, pz, pyaw = m[1:]
-            self._pose = [px, py, pyaw]
-            self._z = pz
-        elif kind == "hl":
-            traj: _Trajectory = m[1]
-            px, py, pz, pyaw = traj.at(now)
-            self._pose = [px, py, pyaw]
-            self._z = pz
-        elif kind == "fall":
-            z0, t0 = m[1], m[2]
-            self._z = max(0.0, z0 - 0.5 * GRAVITY * (now - t0) ** 2)
-        # "rest" and "level" hold the pose
+        elif kind in ("position", "hl"):
+            if kind == "hl":
+                traj: _Trajectory = m[1]
+                px, py, pz, pyaw = traj.at(now)
+            else:
+                px, py, pz, pyaw = m[1:]
+            self._pose = [px - ex, py - ey, pyaw]  # tracked exactly, on the estimate
+            self._z = max(0.0, pz - ez)
+            self._vel = 0j
+        else:  # "rest", "level" and "fall" hold x, y and the yaw
+            if kind == "fall":
+                z0, t0 = m[1], m[2]
+                self._z = max(0.0, z0 - 0.5 * GRAVITY * (now - t0) ** 2)
+            self._vel = 0j
         if kind not in ("rest", "fall"):
             self._motor_s += dt
         self._t_ref = now
+
+    def _fly(self, commanded: complex, yawrate: float, body: bool, dt: float) -> None:
+        """Integrate the horizontal motion over ``dt`` exactly: the velocity follows ``gain x``
+        the commanded one (``body``: a body-frame velocity, turning with the yaw) with a
+        first-order lag, and the yaw turns at ``yawrate``."""
+        x, y, yaw = self._pose
+        g, tau = self.tracking.velocity_gain, self.tracking.velocity_tau_s
+        if tau <= 0.0 and g == 1.0 and body:
+            # the sim's unicycle, through the sim's own integrator
+            speed = abs(commanded)
+            phi = cmath.phase(commanded) if speed > 0.0 else 0.0
+            nx, ny, nth = dynamics.step_reference(x, y, yaw + phi, speed, yawrate, dt)
+            self._pose = [nx, ny, float(dynamics.wrap_angle(nth - phi))]
+            self._vel = speed * cmath.exp(1j * nth)
+            return
+        # The target velocity is c exp(i w t) (w = 0 for a world-frame one); the lag's solution
+        # is A exp(i w t) + (v0 - A) exp(-t / tau), with A = c / (1 + i w tau).
+        c = g * commanded * (cmath.exp(1j * yaw) if body else 1.0)
+        w = yawrate if body else 0.0
+        if tau <= 0.0:
+            shift, vel = c * _arc(w, dt), c * cmath.exp(1j * w * dt)
+        else:
+            a = c / (1.0 + 1j * w * tau)
+            decay = math.exp(-dt / tau)
+            shift = a * _arc(w, dt) + (self._vel - a) * tau * (1.0 - decay)
+            vel = a * cmath.exp(1j * w * dt) + (self._vel - a) * decay
+        yaw = float(dynamics.wrap_angle(yaw + yawrate * dt))
+        self._pose = [x + shift.real, y + shift.imag, yaw]
+        self._vel = vel
 
     def _set_motion(self, now: float) -> None:
         """Re-derive the motion after a change of state or setpoint (after advancing)."""
@@ -441,6 +543,10 @@ class Firmware:
             if f.lock_at_s is not None and since >= f.lock_at_s and not self._tumbled:
                 self._tumbled = True
                 self._crashed = True
+            reset_due = f.estimator_reset_at_s is not None and since >= f.estimator_reset_at_s
+            if reset_due and self.estimator_fault_s is None and not self._dead:
+                self.estimator_fault_s = now
+                self._reset_estimate_to_initial()
         if self._dead:
             return
         # The high-level commander feeds fresh setpoints while it is not disabled.
@@ -492,6 +598,14 @@ class Firmware:
             if new is S.LOCKED:
                 self.console("SUP: Locked, reboot required")
 
+    def _reset_estimate_to_initial(self) -> None:
+        """The Kalman filter's own reset in flight: the estimate jumps to ``kalman.initialX/Y/Z``
+        (the yaw is kept), and with nothing absolute to pull it back it stays there."""
+        init = [self._param("kalman", n)[4] for n in ("initialX", "initialY", "initialZ")]
+        truth = (self._pose[0], self._pose[1], self._z)
+        self._est_err = [float(i) - t for i, t in zip(init, truth)]
+        self.console("ESTKALMAN: State out of bounds, resetting")
+
     def _param(self, group: str, name: str) -> list:
         for p in self._params:
             if p[0] == group and p[1] == name:
@@ -537,7 +651,7 @@ class Firmware:
 
     def hl_stop(self, now: float) -> None:
         """The high-level stop: the planner goes idle, the motors stop."""
-        here = self.pose
+        here = self.estimate_pose
         self._hl_mode = "idle"
         self._hl = _Trajectory("stop", here, here, now, 0.0)
         self._hl_take_priority(now)
@@ -545,8 +659,9 @@ class Firmware:
     def hl_fly(
         self, now: float, kind: str, end: tuple[float, float, float, float], duration_s: float
     ) -> None:
-        """A high-level move (``takeoff``, ``land``, ``goto``) from here to ``end`` (x, y, z, yaw)."""
-        self._hl = _Trajectory(kind, self.pose, end, now, duration_s)
+        """A high-level move (``takeoff``, ``land``, ``goto``) from the estimate to ``end``
+        (x, y, z, yaw), planned and flown on the estimate."""
+        self._hl = _Trajectory(kind, self.estimate_pose, end, now, duration_s)
         self._hl_mode = "flying"
         self._hl_take_priority(now)
 
@@ -609,7 +724,7 @@ class Firmware:
 
     def _fuse(self, x_m: float, y_m: float) -> None:
         """The estimator's update on an external position: the estimate moves
-        ``EXT_POSE_GAIN`` of the way to it (the motion follows the truth, not the estimate)."""
+        ``EXT_POSE_GAIN`` of the way to it, in x and y."""
         if not (math.isfinite(x_m) and math.isfinite(y_m)):
             return
         ex, ey = self.estimate

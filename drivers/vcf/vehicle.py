@@ -44,7 +44,7 @@ from drivers.vcf.crtp import (
     packet,
     toc_crc,
 )
-from drivers.vcf.firmware import IS_FLYING_HYSTERESIS_S, Firmware, VcfFaults
+from drivers.vcf.firmware import IS_FLYING_HYSTERESIS_S, Firmware, VcfFaults, VcfTracking
 
 
 @dataclass
@@ -64,7 +64,8 @@ class VirtualCrazyflie(Firmware):
     fallbacks below). ``auto_arm`` arms the vehicle by itself after the pre-flight checks (as
     brushed Crazyflie 2.x firmware does); off, arming must be requested.
     ``landed_hysteresis_s`` is the firmware's 2 s before a vehicle with idle motors is no longer
-    "flying"; tests may shorten it. The vehicle is driven by :meth:`receive` and :meth:`poll`
+    "flying"; tests may shorten it. ``tracking`` is how its controllers track setpoints
+    (:class:`~drivers.vcf.firmware.VcfTracking`; ``EXACT_TRACKING``: the sim's unicycle). The vehicle is driven by :meth:`receive` and :meth:`poll`
     with a time ``now`` (s, monotonic) from its server, which also owns the lock.
     """
 
@@ -77,10 +78,16 @@ class VirtualCrazyflie(Firmware):
         protocol_version: int = 12,
         auto_arm: bool = False,
         landed_hysteresis_s: float = IS_FLYING_HYSTERESIS_S,
+        tracking: VcfTracking | None = None,
     ) -> None:
         self.protocol_version = int(protocol_version)
         super().__init__(
-            name, start, faults, auto_arm=auto_arm, landed_hysteresis_s=landed_hysteresis_s
+            name,
+            start,
+            faults,
+            auto_arm=auto_arm,
+            landed_hysteresis_s=landed_hysteresis_s,
+            tracking=tracking,
         )
         table = self.log_variables()
         self._log_vars = [(g, n, t) for g, n, t, _ in table]
@@ -244,7 +251,7 @@ class VirtualCrazyflie(Firmware):
         return [packet(PORT_LOG, 1, bytes([cmd, block_id, ENOEXEC]))]
 
     def _log_packet(self, block: _LogBlock, now: float) -> bytes:
-        ms = int(round((now - self.boot_s) * 1000.0)) & 0xFFFFFF
+        ms = self.clock_ms(now)
         body = bytearray([block.ident, ms & 0xFF, (ms >> 8) & 0xFF, (ms >> 16) & 0xFF])
         for ident, t in block.items:
             value = self._log_getters[ident]()
@@ -325,7 +332,7 @@ class VirtualCrazyflie(Firmware):
             return []
         if not self.hl_addressed(data[1]):
             return []
-        here = self.pose
+        here = self.estimate_pose  # the planner starts from where the vehicle thinks it is
         if cmd == 3:  # stop: the planner goes idle, the motors stop
             self.hl_stop(now)
         elif cmd in (7, 8):  # take-off 2, land 2: height, yaw, use current yaw, duration
