@@ -90,6 +90,8 @@ class Link:
     stamp_s: float = -math.inf
     log_clock: LogClock = field(default_factory=LogClock)
     rx_times: collections.deque = field(default_factory=lambda: collections.deque(maxlen=512))
+    #: Estimate samples ``(stamp_s, x, y, z, yaw_rad)`` not yet checked by the plant.
+    estimates: collections.deque = field(default_factory=lambda: collections.deque(maxlen=1024))
     rtt_s: float = 0.0
     radio_quality: float = 1.0
     log_config: LogConfig | None = None
@@ -344,6 +346,7 @@ class Fleet:
                 float(data["stateEstimate.z"]),
                 yaw,
             )
+            link.estimates.append((stamp, *link.pose))
             link.vbat = float(data["pm.vbat"])
             link.info = int(data["supervisor.info"])
             link.rx_s = rx

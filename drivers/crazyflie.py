@@ -17,8 +17,9 @@ takeoff       high-level commander take-off to ``flight_height_m`` over ``takeof
 begin_episode notify-setpoint-stop, then a high-level go-to to each agent's start pose (skipped
               when every agent is already there)
 command       one streamed setpoint per agent per tick (the loop's rate), see below
-land          notify-setpoint-stop, then a high-level land over ``land_duration_s``; a second
-              Ctrl-C while landing stops the motors at once
+land          notify-setpoint-stop, then a high-level land over ``land_duration_s``, down once
+              the supervisor no longer counts the vehicle as flying and a trusted estimate is on
+              the floor (else ``LandingUnconfirmed``); a second Ctrl-C stops the motors at once
 disarm        after the supervisor stops counting the vehicle as flying (the firmware's 2 s
               hysteresis: disarming earlier locks it), a disarm request
 emergency     the supervisor's emergency stop (locks the vehicle until it is rebooted)
@@ -37,14 +38,14 @@ ends where the exact unicycle arc ends; ``vz`` steers the height back to ``fligh
 and ``supervisor.info``. The pose comes from a :class:`StateSource`: :class:`OnboardEstimate` (the
 vehicle's own estimate from that block) is the default; :class:`drivers.mocap.MocapSource`
 (motion capture over zenoh, ``--mocap``) replaces it and forwards every pose to the vehicle.
-Log timestamps (the vehicle's ms clock) are mapped onto the plant clock with the lowest observed
-transport delay, less half the link's round-trip time (cflib's pings), so ``age_s`` includes the
-latency, conservatively. ``link_ok`` is false once cflib reports the link lost or no telemetry came
-for ``link_timeout_s``; ``link_quality`` is the share of the expected log packets received in the
-last second; ``locked`` is the supervisor's locked, crashed or tumbled bit.
-
-The links themselves (connect, parameters, the log block, close) are :mod:`drivers.cf_link`;
-the mapping of log timestamps onto the plant clock is :mod:`drivers.cf_timing`.
+Log timestamps are mapped onto the plant clock by :mod:`drivers.cf_timing` (offset and rate,
+less half cflib's ping round trip, so ``age_s`` includes the latency; a rate off by more than
+``crazyflie.clock_rate_tolerance`` is a ``clock_rate`` report). ``link_ok`` is false once cflib
+reports the link lost or no telemetry came for ``link_timeout_s``; ``link_quality`` is the share
+of the expected log packets received in the last second; ``locked`` is the supervisor's locked,
+crashed or tumbled bit; ``estimate_ok`` is false where the source distrusts its pose or the
+vehicle's own estimate (which the firmware flies on) fails :mod:`drivers.cf_integrity`'s checks.
+The links themselves (connect, parameters, the log block, close) are :mod:`drivers.cf_link`.
 
 Example::
 
@@ -64,10 +65,12 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from drivers.cf_integrity import EstimateIntegrity, check_links, limits_for
 from drivers.cf_link import Fleet, Link
+from drivers.cf_timing import rate_report
 from flightlab import dynamics
 from flightlab.clock import Clock, MonotonicClock
-from flightlab.errors import ConfigError, PlantError
+from flightlab.errors import ConfigError, LandingUnconfirmed, PlantError
 from flightlab.mission import Mission
 from flightlab.plant import Health, HealthReport, Observation, Plant
 from flightlab.settings.plant import CrazyflieConfig
@@ -82,7 +85,9 @@ BIT_FLYING = 1 << 4
 BIT_TUMBLED = 1 << 5
 BIT_LOCKED = 1 << 6
 BIT_CRASHED = 1 << 7
+BIT_HL_ACTIVE = 1 << 8
 BIT_HL_FINISHED = 1 << 9
+BIT_HL_DISABLED = 1 << 10
 BIT_NAMES = (
     "can be armed",
     "armed",
@@ -206,6 +211,10 @@ class CrazyfliePlant(Plant):
         self.fleet = Fleet(uris, names, config, self._clock)
         self.links = self.fleet.links
         self.source: StateSource = state_source or OnboardEstimate()
+        limits = limits_for(float(max(abs(self.low[0]), abs(self.high[0]))), config)
+        self.integrity = [EstimateIntegrity(lk.label(), lk.index, limits) for lk in self.links]
+        self._clock_reported = [False] * n_agents
+        self._unconfirmed: dict[str, str] = {}  # landings not confirmed, by vehicle: why
         self._airborne = False
         self._may_spin = False  # armed (or arming): an emergency stop has something to stop
         self._streaming = False
@@ -382,6 +391,7 @@ class CrazyfliePlant(Plant):
         if self._streaming:
             for link in self.links:
                 link.cf.commander.send_notify_setpoint_stop(NOTIFY_STOP_VALID_MS)
+                self.integrity[link.index].stop_commands()
             self._streaming = False
 
     def _at(self, link: Link, target: np.ndarray) -> bool:
@@ -438,18 +448,35 @@ class CrazyfliePlant(Plant):
                 battery[i] = lk.vbat
                 locked[i] = bool(lk.info & (BIT_LOCKED | BIT_CRASHED | BIT_TUMBLED))
         trusted, reports = self.source.status(now)
-        estimate_ok = np.all(np.isfinite(state), axis=1) & trusted
+        own_ok, own_reports = check_links(self.links, self.integrity, now)
+        estimate_ok = np.all(np.isfinite(state), axis=1) & trusted & own_ok
+        reports = (*reports, *own_reports, *self._clock_reports())
         stamp = np.minimum(stamp, now)
         health = Health(link_ok, quality, battery, estimate_ok, locked, reports)
         return Observation(now, state, stamp, health)
+
+    def _clock_reports(self) -> list[HealthReport]:
+        """A vehicle clock whose rate is outside ``crazyflie.clock_rate_tolerance`` (once)."""
+        out = []
+        for lk in self.links:
+            with lk.lock:
+                found = rate_report(
+                    lk.log_clock, lk.label(), lk.index, self.cfg.clock_rate_tolerance
+                )
+            if found is not None and not self._clock_reported[lk.index]:
+                self._clock_reported[lk.index] = True
+                out.append(found)
+        return out
 
     def _do_command(self, action: np.ndarray) -> None:
         h = self.cfg.flight_height_m
         world = self.cfg.setpoint_mode == "velocity_world"
         if world:
             state, _ = self.source.latest()
+        now = self._now()
         for lk in self.links:
             v, w = (float(a) for a in action[lk.index])
+            self.integrity[lk.index].command(now, v, w)
             yawrate_deg_s = math.degrees(w)
             if world:
                 vx, vy = velocity_world_setpoint(v, w, float(state[lk.index, 2]), self.dt_s)
@@ -473,7 +500,7 @@ class CrazyfliePlant(Plant):
             self._until(
                 "landing",
                 reachable,
-                lambda lk: lk.cf.high_level_commander.land(0.0, duration, yaw=None),
+                lambda lk: self._land_unless_down(lk, duration),
                 lambda lk: self._landed(lk),
                 duration + 1.0,
                 2.0 * duration + 3.0,
@@ -483,10 +510,33 @@ class CrazyfliePlant(Plant):
         except KeyboardInterrupt:
             self._stop_motors()  # a second Ctrl-C while landing: stop now
             raise
+        check_links(self.links, self.integrity, self._now())
+        doubtful = [lk for lk in reachable if not self.integrity[lk.index].trusted]
+        for lk in doubtful:
+            z = self.fleet.telemetry(lk)[0][2]
+            self._unconfirmed[lk.name] = self.integrity[lk.index].unconfirmed_landing(z)
+        if doubtful:
+            raise LandingUnconfirmed("; ".join(self._unconfirmed[lk.name] for lk in doubtful))
+
+    def _land_unless_down(self, lk: Link, duration: float) -> None:
+        """The high-level land, unless the vehicle is down or its land has run (a land sent
+        again to a vehicle whose motors stopped would spin them up again)."""
+        (_, _, z, _), info = self.fleet.telemetry(lk)
+        planner_idle = not info & (BIT_HL_ACTIVE | BIT_HL_DISABLED)
+        if z <= LANDED_Z_M or (info & BIT_HL_FINISHED and planner_idle):
+            return
+        lk.cf.high_level_commander.land(0.0, duration, yaw=None)
 
     def _landed(self, lk: Link) -> bool:
+        """Locked, or no longer flying (motors idle for the hysteresis) and, trusted, on the floor;
+        an untrusted estimate's height is not waited for (the landing is not confirmed)."""
         (_, _, z, _), info = self.fleet.telemetry(lk)
-        return z <= LANDED_Z_M or bool(info & (BIT_LOCKED | BIT_CRASHED))
+        if info & (BIT_LOCKED | BIT_CRASHED):
+            return True
+        if info & BIT_FLYING:
+            return False
+        check_links(self.links, self.integrity, self._now())
+        return z <= LANDED_Z_M or not self.integrity[lk.index].trusted
 
     def _do_disarm(self) -> None:
         if not self.cfg.arm:
@@ -525,10 +575,19 @@ class CrazyfliePlant(Plant):
         self._streaming = False
 
     def stats(self) -> dict[str, Any]:
-        """The state source's counts: ``{"mocap": {body: {...}}}`` on mocap
-        (:meth:`drivers.mocap.MocapSource.stats`), else empty."""
+        """Per vehicle, its clock (:meth:`~drivers.cf_timing.LogClock.summary`) and estimate
+        checks' counts, the landings not confirmed, and the source's counts (on mocap,
+        ``{"mocap": {body: {...}}}``, :meth:`drivers.mocap.MocapSource.stats`)."""
+        out: dict[str, Any] = {
+            "clock": {lk.name: lk.log_clock.summary() for lk in self.links},
+            "estimate": {lk.name: self.integrity[lk.index].counts() for lk in self.links},
+        }
+        if self._unconfirmed:
+            out["landing_unconfirmed"] = dict(self._unconfirmed)
         counts = self.source.stats()
-        return {"mocap": counts} if counts else {}
+        if counts:
+            out["mocap"] = counts
+        return out
 
     def _do_close(self) -> None:
         self._close_links()

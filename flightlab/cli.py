@@ -202,6 +202,12 @@ def _print_summary(summary: dict, run_dir: Path) -> None:
         f"success {summary['success_rate'] * 100:.0f}%, {summary['steps']} steps",
         f"  violation ticks: {vtxt}",
     ]
+    if summary.get("untrusted_ticks"):
+        u = ", ".join(f"{k} {n}" for k, n in summary["untrusted_violations"].items() if n)
+        lines.append(
+            f"  untrusted ticks: {summary['untrusted_ticks']} (some state not trusted; their "
+            f"violations, not counted above: {u or 'none'})"
+        )
     if sep is not None:
         lines.append(f"  separation: min {sep:.3f} m, max {summary['max_separation_m']:.3f} m")
     if summary["min_obstacle_clearance_m"] is not None:

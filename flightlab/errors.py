@@ -72,6 +72,11 @@ class PlantError(FlightlabError):
     exit_code = EXIT_ABORTED
 
 
+class LandingUnconfirmed(PlantError):
+    """A landing ran to its end (the motors are idle), but the backend cannot confirm that every
+    vehicle came down safely (its state estimate is not trusted); the plant counts as landed."""
+
+
 class WatchdogTrip(FlightlabError):
     """An unrecoverable watchdog trip ended the flight."""
 

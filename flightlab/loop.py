@@ -147,8 +147,9 @@ class ControlLoop:
             else:
                 self._event("landing", "none", None, "vehicles landed and closed")
         except FlightlabError as err:
-            outcome, reason = "aborted", str(err)
-            self._event("abort", "stop", None, reason)
+            # after an episode's abort, landing may fail too: keep both reasons
+            outcome, reason = "aborted", f"{reason}; then {err}" if reason else str(err)
+            self._event("abort", "stop", None, str(err))
         except KeyboardInterrupt as err:
             # Outside the step loop (take-off, flying to the start, landing): the flight scope
             # has already landed or stopped the vehicles on its way out.
@@ -261,7 +262,7 @@ class ControlLoop:
                     hold,
                     budget,
                 )
-                acc.add_state(obs.state)
+                acc.add_state(obs.state, obs.health.estimate_ok)
                 acc.add_step(
                     compute_s,
                     compute_s <= budget,
@@ -340,6 +341,7 @@ class ControlLoop:
             deadline_met=True if budget is None else compute_s <= budget,
             hold=hold,
             layers=tuple(steps),
+            estimate_ok=obs.health.estimate_ok,
         )
         self.telemetry.tick(
             TickFrame(
@@ -360,4 +362,4 @@ class ControlLoop:
 
     def _terminal_row(self, ep: int, step: int, obs: Any, r: float, terminal: int) -> None:
         self._record_tick(ep, step, obs, None, None, r, terminal, (), 0.0, False, None)
-        self.acc.add_state(obs.state)
+        self.acc.add_state(obs.state, obs.health.estimate_ok)

@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from flightlab.errors import PlantError
+from flightlab.errors import LandingUnconfirmed, PlantError
 
 
 class Phase(enum.Enum):
@@ -177,9 +177,14 @@ class Plant(abc.ABC):
         self._do_command(np.clip(action, self.low, self.high))
 
     def land(self) -> None:
-        """Land every vehicle (blocks until down)."""
+        """Land every vehicle (blocks until down). A :class:`LandingUnconfirmed` leaves the plant
+        landed (the motors are idle) and says which vehicle it could not confirm."""
         self._require("land", Phase.FLYING, Phase.ARMED)
-        self._do_land()
+        try:
+            self._do_land()
+        except LandingUnconfirmed:
+            self._phase = Phase.LANDED
+            raise
         self._phase = Phase.LANDED
 
     def disarm(self) -> None:
@@ -252,7 +257,9 @@ def flight(plant: Plant) -> Iterator[Plant]:
     """Connect, arm and take off; on leaving, land, disarm and close, whatever happened.
 
     If an exception leaves the block, the plant tries a graceful landing first and, if that fails
-    too, stops the motors; the exception then propagates.
+    too, stops the motors; the exception then propagates. A landing that could not be confirmed
+    (:class:`LandingUnconfirmed`) still disarms, and its error propagates (after an exception, the
+    exception does).
     """
     try:
         plant.connect()
@@ -263,10 +270,12 @@ def flight(plant: Plant) -> Iterator[Plant]:
         _emergency_exit(plant)
         raise
     else:
-        if plant.phase in (Phase.FLYING, Phase.ARMED):
-            plant.land()
-        if plant.phase is Phase.LANDED:
-            plant.disarm()
+        try:
+            if plant.phase in (Phase.FLYING, Phase.ARMED):
+                plant.land()
+        finally:
+            if plant.phase is Phase.LANDED:
+                plant.disarm()
     finally:
         plant.close()
 
@@ -275,7 +284,10 @@ def _emergency_exit(plant: Plant) -> None:
     """Bring the vehicles to a safe state after a failure: land if possible, else stop."""
     try:
         if plant.phase in (Phase.FLYING, Phase.ARMED):
-            plant.land()
+            try:
+                plant.land()
+            except LandingUnconfirmed:
+                pass  # down, motors idle; the exception that brought us here is the one to tell
             plant.disarm()
             return
     except Exception:  # noqa: BLE001 - the landing failed; stopping the motors is all that is left

@@ -55,7 +55,8 @@ CREATE TABLE ticks (
     intervened TEXT NOT NULL,
     compute_s REAL NOT NULL,
     deadline_met INTEGER NOT NULL,
-    hold INTEGER NOT NULL
+    hold INTEGER NOT NULL,
+    estimate_ok BLOB
 );
 CREATE TABLE layer_steps (
     tick INTEGER NOT NULL,
@@ -194,11 +195,14 @@ class FlightRecorder:
         deadline_met: bool,
         hold: bool,
         layers: tuple[Any, ...] = (),
+        estimate_ok: np.ndarray | None = None,
     ) -> int:
-        """Record one tick (``layers``: the chain's :class:`~safety.layers.LayerStep` list)."""
+        """Record one tick (``layers``: the chain's :class:`~safety.layers.LayerStep` list;
+        ``estimate_ok``: per agent whether its state was trusted, ``(N,)``, None: all were)."""
         k = self._tick
+        trusted = None if estimate_ok is None else np.asarray(estimate_ok, float)
         self._db.execute(
-            "INSERT INTO ticks VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
+            "INSERT INTO ticks VALUES (?,?,?,?,?,?,?,?,?,?,?,?,?,?,?)",
             (
                 k,
                 episode,
@@ -214,6 +218,7 @@ class FlightRecorder:
                 compute_s,
                 int(deadline_met),
                 int(hold),
+                _blob(trusted),
             ),
         )
         if layers:
@@ -271,6 +276,8 @@ class FlightRecords:
     """A run's per-tick records as numpy arrays (T ticks, N agents, L layers).
 
     ``proposed`` and ``executed`` are NaN on terminal rows, where no action was taken.
+    ``estimate_ok`` is ``(T, N)``: whether each agent's state was trusted (True where the records
+    do not say).
     ``layer_actions`` is ``(T, L, N, 2)`` and ``layer_reasons`` ``(T, L)`` (empty strings where a
     tick has no layer row).
     """
@@ -290,6 +297,7 @@ class FlightRecords:
     compute_s: np.ndarray
     deadline_met: np.ndarray
     hold: np.ndarray
+    estimate_ok: np.ndarray
     layer_actions: np.ndarray
     layer_reasons: np.ndarray
     events: list[dict[str, Any]]
@@ -315,7 +323,8 @@ def load_records(run_dir: str | Path) -> FlightRecords:
         meta = {k: json.loads(v) for k, v in db.execute("SELECT key, value FROM meta")}
         n = int(meta["n_agents"])
         rows = db.execute("SELECT * FROM ticks ORDER BY tick").fetchall()
-        cols = list(zip(*rows)) if rows else [()] * 14
+        cols = list(zip(*rows)) if rows else [()] * 15
+        trust = list(cols[14]) if len(cols) > 14 else [None] * len(rows)  # older records: none
         layers = meta.get("layers", [])
         n_layers = len(layers)
         t = len(rows)
@@ -356,6 +365,7 @@ def load_records(run_dir: str | Path) -> FlightRecords:
         compute_s=np.array(cols[11], dtype=float),
         deadline_met=np.array(cols[12], dtype=bool),
         hold=np.array(cols[13], dtype=bool),
+        estimate_ok=np.nan_to_num(_stack(trust, (n,)), nan=1.0) > 0.5,
         layer_actions=layer_actions,
         layer_reasons=layer_reasons,
         events=events,

@@ -2,7 +2,10 @@
 
 Violations are counted in ticks: ``violations["collision"]`` is the number of recorded ticks whose
 observed state violates at least one collision constraint (likewise for the other types), so the
-figures can be recomputed from the records alone (see ``tests/test_fly.py``).
+figures can be recomputed from the records alone (see ``tests/test_fly.py``). A tick where some
+agent's state is not trusted (its estimate jumped, for example) says nothing about what happened:
+it is counted in ``untrusted_ticks``, its violations in ``untrusted_violations`` and not in
+``violations``, and its separations and clearances are left out of the extremes.
 """
 
 from __future__ import annotations
@@ -24,6 +27,8 @@ class SummaryAccumulator:
         self.zone = SafeZone(mission.zone)
         self.layer_names = layer_names
         self.violations = dict.fromkeys(CONSTRAINT_TYPES, 0)
+        self.untrusted_violations = dict.fromkeys(CONSTRAINT_TYPES, 0)
+        self.untrusted_ticks = 0
         self.interventions = dict.fromkeys(layer_names, 0)
         self.reasons: Counter[str] = Counter()
         self.trips: Counter[str] = Counter()
@@ -41,9 +46,16 @@ class SummaryAccumulator:
         self._centres = np.array([o.centre for o in mission.obstacles], dtype=float).reshape(-1, 2)
         self._radii = radii
 
-    def add_state(self, state: np.ndarray) -> None:
-        """A recorded state (every row, terminal rows included)."""
+    def add_state(self, state: np.ndarray, trusted: np.ndarray | None = None) -> None:
+        """A recorded state (every row, terminal rows included); ``trusted`` ``(N,)``: whether
+        each agent's state is trusted (None: all are)."""
         self.ticks += 1
+        if trusted is not None and not np.all(trusted):
+            self.untrusted_ticks += 1
+            for kind, amount in self.zone.violations(state).items():
+                if amount > 0.0:
+                    self.untrusted_violations[kind] += 1
+            return
         for kind, amount in self.zone.violations(state).items():
             if amount > 0.0:
                 self.violations[kind] += 1
@@ -111,6 +123,8 @@ class SummaryAccumulator:
             "deadlocks": sum(e["outcome"] == "deadlock" for e in self.episodes),
             "violations": dict(self.violations),
             "violation_ticks": sum(self.violations.values()),
+            "untrusted_ticks": self.untrusted_ticks,
+            "untrusted_violations": dict(self.untrusted_violations),
             "min_separation_m": finite(self.min_sep),
             "max_separation_m": finite(self.max_sep),
             "min_obstacle_clearance_m": finite(self.min_clear),

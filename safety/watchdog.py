@@ -14,7 +14,8 @@ trip                    when                                        response
 ``battery_low``         battery under battery_warn_v                 ``LAND``
 ``battery_critical``    battery under battery_critical_v             ``STOP``
 ``vehicle_locked``      a vehicle reports it is locked or crashed    ``STOP``
-``estimate_bad``        a vehicle reports an untrusted estimate      ``HOLD``
+``estimate_bad``        a vehicle reports an untrusted estimate      ``HOLD``;
+                        untrusted for estimate_land_s                ``LAND``
 (a backend's report)    the plant's ``Health.reports`` (for example  as reported
                         ``mocap_rate``, ``mocap_jump``)
 ======================  ==========================================  ===========
@@ -68,7 +69,8 @@ def worst(trips: Sequence[Trip]) -> Response:
 
 
 class Watchdog:
-    """Checks the mission's watchdog limits. Its only state is the count of consecutive overruns."""
+    """Checks the mission's watchdog limits. Its only state is the count of consecutive overruns
+    and, per agent, since when (the observations' time) its estimate has been untrusted."""
 
     def __init__(self, mission: Mission) -> None:
         self.limits = mission.watchdog
@@ -77,10 +79,12 @@ class Watchdog:
         g = self.limits.geofence_margin_m
         self._fence = (ws.x[0] - g, ws.x[1] + g, ws.y[0] - g, ws.y[1] + g)
         self._overruns = 0
+        self._untrusted_since = np.full(mission.n_agents, np.nan)
 
     def reset(self) -> None:
-        """Forget the overrun streak."""
+        """Forget the overrun streak and the untrusted estimates' start."""
         self._overruns = 0
+        self._untrusted_since[:] = np.nan
 
     def check(self, obs: Observation, compute_s: float) -> list[Trip]:
         """All trips for this tick, given the observation and the tick's compute time (s)."""
@@ -112,6 +116,12 @@ class Watchdog:
             critical = np.isfinite(battery) & (battery < lim.battery_critical_v)
             low = np.isfinite(battery) & (battery < lim.battery_warn_v)
         outside = ~((f[0] <= x) & (x <= f[1]) & (f[2] <= y) & (y <= f[3]))
+        untrusted = ~np.asarray(h.estimate_ok, bool)
+        since = self._untrusted_since
+        if since.shape != untrusted.shape:
+            since = self._untrusted_since = np.full(untrusted.shape, np.nan)
+        since[~untrusted] = np.nan
+        since[untrusted & np.isnan(since)] = obs.t_s
         flagged = (
             np.asarray(h.locked, bool)
             | ~np.asarray(h.estimate_ok, bool)
@@ -129,10 +139,22 @@ class Watchdog:
             i = int(i)
             if h.locked[i]:
                 trips.append(Trip("vehicle_locked", Response.STOP, i, f"agent {i} is locked"))
-            if not h.estimate_ok[i]:
-                trips.append(
-                    Trip("estimate_bad", Response.HOLD, i, f"agent {i} estimate untrusted")
-                )
+            if untrusted[i]:
+                for_s = obs.t_s - since[i]
+                if for_s >= lim.estimate_land_s:
+                    trips.append(
+                        Trip(
+                            "estimate_bad",
+                            Response.LAND,
+                            i,
+                            f"agent {i} estimate untrusted for {for_s:.2f} s "
+                            f"(watchdog.estimate_land_s {lim.estimate_land_s:g} s)",
+                        )
+                    )
+                else:
+                    trips.append(
+                        Trip("estimate_bad", Response.HOLD, i, f"agent {i} estimate untrusted")
+                    )
             if not h.link_ok[i]:
                 trips.append(Trip("link_lost", Response.LAND, i, f"agent {i} link lost"))
             v = battery[i]

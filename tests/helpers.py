@@ -8,15 +8,27 @@ import numpy as np
 
 
 def recompute(mission_data, rec):
-    """Separations, clearances and violation ticks from the recorded states, by hand."""
-    pos = rec.state[..., :2]
+    """Separations, clearances and violation ticks from the recorded states, by hand: the ticks
+    whose every state is trusted count (``violations``, the extremes), the others apart
+    (``untrusted_violations``)."""
+    ok = rec.estimate_ok.all(axis=1)
+    out = _figures(mission_data, rec.state[ok])
+    out["untrusted_violations"] = _figures(mission_data, rec.state[~ok])["violations"]
+    out["untrusted_ticks"] = int((~ok).sum())
+    return out
+
+
+def _figures(mission_data, state):
+    pos = state[..., :2]
     n = pos.shape[1]
-    seps = np.stack(
-        [np.hypot(*(pos[:, i] - pos[:, j]).T) for i, j in itertools.combinations(range(n), 2)],
-        axis=1,
-    )
+    pairs = list(itertools.combinations(range(n), 2))
+    seps = np.stack([np.hypot(*(pos[:, i] - pos[:, j]).T) for i, j in pairs], axis=1)
     c = mission_data["constraints"]
-    out = {"min_sep": seps.min(), "max_sep": seps.max(), "violations": {}}
+    out = {
+        "min_sep": seps.min(initial=np.inf),
+        "max_sep": seps.max(initial=-np.inf),
+        "violations": {},
+    }
     v = out["violations"]
     v["collision"] = (
         int((seps < c["collision"]["min_separation_m"]).any(axis=1).sum()) if c["collision"] else 0
@@ -31,7 +43,7 @@ def recompute(mission_data, rec):
         clear = np.stack(
             [np.hypot(*(pos - o["centre"]).transpose(2, 0, 1)) - o["radius_m"] for o in obs], axis=2
         )
-        out["min_clear"] = clear.min()
+        out["min_clear"] = clear.min(initial=np.inf)
         v["obstacle"] = (
             int((clear < c["obstacle"]["clearance_m"]).any(axis=(1, 2)).sum())
             if c["obstacle"]

@@ -82,6 +82,9 @@ class CrazyflieConfig:
     estimate_timeout_s: float = spec(10.0, lo=0.1, hi=120.0)
     #: No telemetry for this long (s) and the link counts as lost.
     link_timeout_s: float = spec(0.5, lo=0.02, hi=10.0)
+    #: A vehicle clock whose rate against the host's is off by more than this share (0.05: 5 %)
+    #: is reported and lands the vehicles (the timestamp map follows any rate within 20 %).
+    clock_rate_tolerance: float = spec(0.05, lo=0.0, lo_open=True, hi=0.15)
     #: Directory of cflib's TOC cache (``~`` expands; relative paths from the working directory;
     #: null: no cache).
     cache_dir: str | None = "~/.cache/flightlab/cflib-toc"

@@ -31,6 +31,9 @@ class WatchdogLimits:
     stale_land_s: float = spec(1.0, lo=0.0, lo_open=True)
     #: An agent this far (m) outside B trips the geofence: stop and land.
     geofence_margin_m: float = spec(0.3, lo=0.0)
+    #: An agent's estimate untrusted (``estimate_bad``: a jump, a disagreement with the commanded
+    #: motion, a motion-capture jump) holds every agent; untrusted this long (s) lands.
+    estimate_land_s: float = spec(2.0, lo=0.0)
     #: Battery below this (V) lands the vehicles gracefully.
     battery_warn_v: float = spec(3.8, lo=0.0)
     #: Battery below this (V) stops immediately.
