@@ -112,6 +112,8 @@ class Link:
     stamp_s: float = -math.inf
     log_clock: LogClock = field(default_factory=LogClock)
     rx_times: collections.deque = field(default_factory=lambda: collections.deque(maxlen=512))
+    #: Estimate samples ``(stamp_s, x, y, z, yaw_rad)`` not yet checked by the plant.
+    estimates: collections.deque = field(default_factory=lambda: collections.deque(maxlen=1024))
     rtt_s: float = 0.0
     radio_quality: float = 1.0
     log_config: LogConfig | None = None
@@ -433,6 +435,7 @@ class Fleet:
             link.stamp_s = max(link.stamp_s, stamp)
             x, y, z, yaw_deg = plan.pose(data)
             link.pose = (x, y, z, float(dynamics.wrap_angle(math.radians(yaw_deg))))
+            link.estimates.append((stamp, *link.pose))
             link.vbat = plan.battery_v(data)
             link.info = plan.supervisor_info(data)
             link.rx_s = rx

@@ -28,7 +28,9 @@ BIT_FLYING = 1 << 4
 BIT_TUMBLED = 1 << 5
 BIT_LOCKED = 1 << 6
 BIT_CRASHED = 1 << 7
+BIT_HL_ACTIVE = 1 << 8
 BIT_HL_FINISHED = 1 << 9
+BIT_HL_DISABLED = 1 << 10
 BIT_NAMES = (
     "can be armed",
     "armed",

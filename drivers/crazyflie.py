@@ -1,6 +1,9 @@
 """The Crazyflie plant: N real (or virtual) Crazyflies through cflib, one URI per agent.
 
-The lifecycle of :class:`~flightlab.plant.Plant` maps onto the vehicles like this:
+The lifecycle of :class:`~flightlab.plant.Plant` maps onto the vehicles like this (the module is
+over 600 lines because these steps, each confirmed from telemetry with its deadline, its resends
+and its failure message, are one sequence over the same links and flags; the links, the log, the
+state sources, the clock map and the estimate's checks live in modules of their own):
 
 ============  ===================================================================================
 phase step    what the vehicles are told (every step confirmed from telemetry, with a deadline)
@@ -20,10 +23,12 @@ takeoff       high-level commander take-off to ``flight_height_m`` over ``takeof
 begin_episode notify-setpoint-stop, then a high-level go-to to each agent's start pose (skipped
               when every agent is already there)
 command       one streamed setpoint per agent per tick (the loop's rate), see below
-land          notify-setpoint-stop, then a high-level land to z = 0 over ``land_duration_s``;
-              once it is down and the landing trajectory has ended, the high-level stop (the motors
-              stop by the commander, on the ground), confirmed from the motor log where there is
-              one; a second Ctrl-C while landing stops the motors at once
+land          notify-setpoint-stop, then a high-level land to z = 0 over ``land_duration_s``,
+              down once the supervisor no longer counts the vehicle as flying and a trusted
+              estimate is on the floor (else ``LandingUnconfirmed``); once the landing trajectory
+              has ended, the high-level stop (the motors stop by the commander, on the ground),
+              confirmed from the motor log where there is one; a second Ctrl-C while landing
+              stops the motors at once
 disarm        after the supervisor stops counting the vehicle as flying (the firmware's 2 s
               hysteresis: disarming earlier locks it), a disarm request; a vehicle that stays armed
               (auto-arming firmware arms itself again) is a warning: its motors are stopped
@@ -45,14 +50,14 @@ and ``supervisor.info`` (or the alternatives its firmware logs; without ``pm.vba
 NaN: no battery checks). The pose comes from a :class:`StateSource`: :class:`OnboardEstimate` (the
 vehicle's own estimate from that block) is the default; :class:`drivers.mocap.MocapSource`
 (motion capture over zenoh, ``--mocap``) replaces it and forwards every pose to the vehicle.
-Log timestamps (the vehicle's ms clock) are mapped onto the plant clock with the lowest observed
-transport delay, less half the link's round-trip time (cflib's pings), so ``age_s`` includes the
-latency, conservatively. ``link_ok`` is false once cflib reports the link lost or no telemetry came
-for ``link_timeout_s``; ``link_quality`` is the share of the expected log packets received in the
-last second; ``locked`` is the supervisor's locked, crashed or tumbled bit.
-
-The links themselves (connect, parameters, the log block, close) are :mod:`drivers.cf_link`;
-the mapping of log timestamps onto the plant clock is :mod:`drivers.cf_timing`.
+Log timestamps are mapped onto the plant clock by :mod:`drivers.cf_timing` (offset and rate,
+less half cflib's ping round trip, so ``age_s`` includes the latency; a rate off by more than
+``crazyflie.clock_rate_tolerance`` is a ``clock_rate`` report). ``link_ok`` is false once cflib
+reports the link lost or no telemetry came for ``link_timeout_s``; ``link_quality`` is the share
+of the expected log packets received in the last second; ``locked`` is the supervisor's locked,
+crashed or tumbled bit; ``estimate_ok`` is false where the source distrusts its pose or the
+vehicle's own estimate (which the firmware flies on) fails :mod:`drivers.cf_integrity`'s checks.
+The links themselves (connect, parameters, the log block, close) are :mod:`drivers.cf_link`.
 
 Example::
 
@@ -72,23 +77,28 @@ from typing import Any
 
 import numpy as np
 
+from drivers.cf_integrity import EstimateIntegrity, check_links, limits_for
 from drivers.cf_link import Fleet, Link
 from drivers.cf_log import (
     BIT_ARMED,
     BIT_AUTO_ARMED,
     BIT_CRASHED,
     BIT_FLYING,
+    BIT_HL_ACTIVE,
+    BIT_HL_DISABLED,
+    BIT_HL_FINISHED,
     BIT_LOCKED,
     BIT_TUMBLED,
     MOTOR_STOP_SETTLE_S,
     describe_supervisor,
 )
 from drivers.cf_state import OnboardEstimate, StateSource
+from drivers.cf_timing import rate_report
 from flightlab import dynamics
 from flightlab.clock import Clock, MonotonicClock
-from flightlab.errors import ConfigError, PlantError
+from flightlab.errors import ConfigError, LandingUnconfirmed, PlantError
 from flightlab.mission import Mission
-from flightlab.plant import Health, Observation, Plant
+from flightlab.plant import Health, HealthReport, Observation, Plant
 from flightlab.settings.plant import CrazyflieConfig
 
 # cflib reports link errors through logging; the plant turns them into health and errors, so keep
@@ -156,6 +166,10 @@ class CrazyfliePlant(Plant):
         )
         self.links = self.fleet.links
         self.source: StateSource = state_source or OnboardEstimate()
+        limits = limits_for(float(max(abs(self.low[0]), abs(self.high[0]))), config)
+        self.integrity = [EstimateIntegrity(lk.label(), lk.index, limits) for lk in self.links]
+        self._clock_reported = [False] * n_agents
+        self._unconfirmed: dict[str, str] = {}  # landings not confirmed, by vehicle: why
         self._airborne = False
         self._may_spin = False  # armed (or arming): an emergency stop has something to stop
         self._streaming = False
@@ -336,6 +350,7 @@ class CrazyfliePlant(Plant):
         if self._streaming:
             for link in self.links:
                 link.cf.commander.send_notify_setpoint_stop(NOTIFY_STOP_VALID_MS)
+                self.integrity[link.index].stop_commands()
             self._streaming = False
 
     def _at(self, link: Link, target: np.ndarray) -> bool:
@@ -392,18 +407,35 @@ class CrazyfliePlant(Plant):
                 battery[i] = lk.vbat
                 locked[i] = bool(lk.info & (BIT_LOCKED | BIT_CRASHED | BIT_TUMBLED))
         trusted, reports = self.source.status(now)
-        estimate_ok = np.all(np.isfinite(state), axis=1) & trusted
+        own_ok, own_reports = check_links(self.links, self.integrity, now)
+        estimate_ok = np.all(np.isfinite(state), axis=1) & trusted & own_ok
+        reports = (*reports, *own_reports, *self._clock_reports())
         stamp = np.minimum(stamp, now)
         health = Health(link_ok, quality, battery, estimate_ok, locked, reports)
         return Observation(now, state, stamp, health)
+
+    def _clock_reports(self) -> list[HealthReport]:
+        """A vehicle clock whose rate is outside ``crazyflie.clock_rate_tolerance`` (once)."""
+        out = []
+        for lk in self.links:
+            with lk.lock:
+                found = rate_report(
+                    lk.log_clock, lk.label(), lk.index, self.cfg.clock_rate_tolerance
+                )
+            if found is not None and not self._clock_reported[lk.index]:
+                self._clock_reported[lk.index] = True
+                out.append(found)
+        return out
 
     def _do_command(self, action: np.ndarray) -> None:
         h = self.cfg.flight_height_m
         world = self.cfg.setpoint_mode == "velocity_world"
         if world:
             state, _ = self.source.latest()
+        now = self._now()
         for lk in self.links:
             v, w = (float(a) for a in action[lk.index])
+            self.integrity[lk.index].command(now, v, w)
             yawrate_deg_s = math.degrees(w)
             if world:
                 vx, vy = velocity_world_setpoint(v, w, float(state[lk.index, 2]), self.dt_s)
@@ -433,7 +465,7 @@ class CrazyfliePlant(Plant):
             self._until(
                 "landing",
                 reachable,
-                land,
+                lambda lk: None if self._land_ran(lk) else land(lk),
                 lambda lk: self._landed(lk),
                 duration + 1.0,
                 2.0 * duration + 3.0,
@@ -446,6 +478,20 @@ class CrazyfliePlant(Plant):
         except KeyboardInterrupt:
             self._stop_motors()  # a second Ctrl-C while landing: stop now
             raise
+        check_links(self.links, self.integrity, self._now())
+        doubtful = [lk for lk in reachable if not self.integrity[lk.index].trusted]
+        for lk in doubtful:
+            z = self.fleet.telemetry(lk)[0][2]
+            self._unconfirmed[lk.name] = self.integrity[lk.index].unconfirmed_landing(z)
+        if doubtful:
+            raise LandingUnconfirmed("; ".join(self._unconfirmed[lk.name] for lk in doubtful))
+
+    def _land_ran(self, lk: Link) -> bool:
+        """The vehicle is down or its land has run: no land is sent again (to a vehicle whose
+        motors stopped, it would spin them up again)."""
+        (_, _, z, _), info = self.fleet.telemetry(lk)
+        planner_idle = not info & (BIT_HL_ACTIVE | BIT_HL_DISABLED)
+        return z <= LANDED_Z_M or bool(info & BIT_HL_FINISHED and planner_idle)
 
     def _stop_on_ground(self, links: Sequence[Link], ends: dict[int, float]) -> None:
         """Stop the motors of landed vehicles by the commander, before anything closes the link.
@@ -483,8 +529,15 @@ class CrazyfliePlant(Plant):
         )
 
     def _landed(self, lk: Link) -> bool:
+        """Locked, or no longer flying (motors idle for the hysteresis) and, trusted, on the floor;
+        an untrusted estimate's height is not waited for (the landing is not confirmed)."""
         (_, _, z, _), info = self.fleet.telemetry(lk)
-        return z <= LANDED_Z_M or bool(info & (BIT_LOCKED | BIT_CRASHED))
+        if info & (BIT_LOCKED | BIT_CRASHED):
+            return True
+        if info & BIT_FLYING:
+            return False
+        check_links(self.links, self.integrity, self._now())
+        return z <= LANDED_Z_M or not self.integrity[lk.index].trusted
 
     def _do_disarm(self) -> None:
         if not self.cfg.arm:
@@ -551,10 +604,19 @@ class CrazyfliePlant(Plant):
         self._streaming = False
 
     def stats(self) -> dict[str, Any]:
-        """The state source's counts: ``{"mocap": {body: {...}}}`` on mocap
-        (:meth:`drivers.mocap.MocapSource.stats`), else empty."""
+        """Per vehicle, its clock (:meth:`~drivers.cf_timing.LogClock.summary`) and estimate
+        checks' counts, the landings not confirmed, and the source's counts (on mocap,
+        ``{"mocap": {body: {...}}}``, :meth:`drivers.mocap.MocapSource.stats`)."""
+        out: dict[str, Any] = {
+            "clock": {lk.name: lk.log_clock.summary() for lk in self.links},
+            "estimate": {lk.name: self.integrity[lk.index].counts() for lk in self.links},
+        }
+        if self._unconfirmed:
+            out["landing_unconfirmed"] = dict(self._unconfirmed)
         counts = self.source.stats()
-        return {"mocap": counts} if counts else {}
+        if counts:
+            out["mocap"] = counts
+        return out
 
     def _do_close(self) -> None:
         self._close_links()

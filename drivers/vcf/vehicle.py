@@ -45,7 +45,7 @@ from drivers.vcf.crtp import (
     packet,
     toc_crc,
 )
-from drivers.vcf.firmware import IS_FLYING_HYSTERESIS_S, Firmware, VcfFaults
+from drivers.vcf.firmware import IS_FLYING_HYSTERESIS_S, Firmware, VcfFaults, VcfTracking
 
 
 @dataclass
@@ -68,7 +68,8 @@ class VirtualCrazyflie(Firmware):
     arms itself again at the supervisor's next pass, as the firmware's supervisor does: it stays
     armed. ``faults.missing_log`` leaves log groups or variables out of its TOC.
     ``landed_hysteresis_s`` is the firmware's 2 s before a vehicle with idle motors is no longer
-    "flying"; tests may shorten it. The vehicle is driven by :meth:`receive` and :meth:`poll`
+    "flying"; tests may shorten it. ``tracking`` is how its controllers track setpoints
+    (:class:`~drivers.vcf.firmware.VcfTracking`; ``EXACT_TRACKING``: the sim's unicycle). The vehicle is driven by :meth:`receive` and :meth:`poll`
     with a time ``now`` (s, monotonic) from its server, which also owns the lock.
     """
 
@@ -81,10 +82,16 @@ class VirtualCrazyflie(Firmware):
         protocol_version: int = 12,
         auto_arm: bool = False,
         landed_hysteresis_s: float = IS_FLYING_HYSTERESIS_S,
+        tracking: VcfTracking | None = None,
     ) -> None:
         self.protocol_version = int(protocol_version)
         super().__init__(
-            name, start, faults, auto_arm=auto_arm, landed_hysteresis_s=landed_hysteresis_s
+            name,
+            start,
+            faults,
+            auto_arm=auto_arm,
+            landed_hysteresis_s=landed_hysteresis_s,
+            tracking=tracking,
         )
         full = self.log_variables()
         for entry in self.faults.missing_log:
@@ -265,7 +272,7 @@ class VirtualCrazyflie(Firmware):
         return [packet(PORT_LOG, 1, bytes([cmd, block_id, ENOEXEC]))]
 
     def _log_packet(self, block: _LogBlock, now: float) -> bytes:
-        ms = int(round((now - self.boot_s) * 1000.0)) & 0xFFFFFF
+        ms = self.clock_ms(now)
         body = bytearray([block.ident, ms & 0xFF, (ms >> 8) & 0xFF, (ms >> 16) & 0xFF])
         for ident, t in block.items:
             value = self._log_getters[ident]()
@@ -349,7 +356,7 @@ class VirtualCrazyflie(Firmware):
             return []
         if not self.hl_addressed(data[1]):
             return []
-        here = self.pose
+        here = self.estimate_pose  # the planner starts from where the vehicle thinks it is
         if cmd == 3:  # stop: the planner goes idle, the motors stop
             self._heard(now, "high-level stop")
             self.hl_stop(now)
