@@ -257,3 +257,32 @@ def test_the_report_needs_a_fix_line_for_anything_but_pass():
     r = Report([Check("a", "1", "2", PASS), Check("b", "1", "2", WARN, "do x")])
     assert r.passed and "WARN b: do x" in r.table()
     assert not Report([Check("c", "-", "-", SKIP, "fix a first")]).passed
+
+
+@pytest.mark.parametrize(
+    "faults, rate_hz, bad",
+    [
+        (None, 100.0, {}),
+        ("swap", 100.0, {"mocap.cf1.agree": FAIL, "mocap.cf2.agree": FAIL}),
+        (None, 50.0, {"mocap.cf1.rate": FAIL, "mocap.cf2.rate": FAIL}),
+    ],
+    ids=["tracked", "swapped-bodies", "low-rate"],
+)
+def test_the_mocap_checks(tmp_path, faults, rate_hz, bad):
+    from drivers import mocap_publish as mp
+    from tests.test_mocap_flight import World
+
+    path = write_mission(tmp_path)
+    knobs = mp.PublishFaults(swap=(0, 1)) if faults == "swap" else mp.PublishFaults()
+    world = World(path, knobs, rate_hz=rate_hz)
+    try:
+        code, report = checklist(
+            path, tmp_path, world.server.uris, "--mocap", f"zenoh:{world.mocap_ep}"
+        )
+    finally:
+        world.close()
+    ids = {c["id"] for c in report["checks"]}
+    for body in ("cf1", "cf2"):
+        assert {f"mocap.{body}.{k}" for k in ("tracked", "rate", "jitter", "agree")} <= ids
+    assert not_passed(report) == bad
+    assert code == (errors.EXIT_OK if not bad else errors.EXIT_NOT_CLEARED)
