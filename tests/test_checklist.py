@@ -9,7 +9,7 @@ import json
 import pytest
 import yaml
 
-from drivers.vcf import VcfFaults, VcfServer, vehicles_for
+from drivers.vcf import SupervisorState, VcfFaults, VcfServer, vehicles_for
 from flightlab import errors
 from flightlab.checklist.report import FAIL, PASS, SKIP, WARN, Check, Report
 from flightlab.checklist.run import find_passing, fingerprint
@@ -286,3 +286,19 @@ def test_the_mocap_checks(tmp_path, faults, rate_hz, bad):
         assert {f"mocap.{body}.{k}" for k in ("tracked", "rate", "jitter", "agree")} <= ids
     assert not_passed(report) == bad
     assert code == (errors.EXIT_OK if not bad else errors.EXIT_NOT_CLEARED)
+
+
+def test_the_optional_emergency_stop_check_locks_the_vehicle(tmp_path):
+    path = write_mission(tmp_path)
+    (tmp_path / "checklist.yaml").write_text(yaml.safe_dump({**QUICK, "emergency_stop": True}))
+    mission = load_mission(path)
+    server = serve(mission)
+    try:
+        code, report = checklist(path, tmp_path, server.uris)
+        states = [server.snapshot(k)["state"] for k in range(2)]
+    finally:
+        server.stop()
+    assert code == errors.EXIT_OK and not not_passed(report)
+    estops = [c for c in report["checks"] if c["id"].endswith(".estop")]
+    assert len(estops) == 2 and all("reboot it" in c["measured"] for c in estops)
+    assert all(s is SupervisorState.LOCKED for s in states)  # the vcf's own state
