@@ -4,7 +4,8 @@
 recording unless ``--rerun off``); ``flightlab replay RUN_DIR`` rebuilds a flight's recording from
 its records; ``flightlab check MISSION`` validates a mission and prints it fully resolved;
 ``flightlab vcf --count N --port 0`` serves virtual Crazyflies for ``--backend crazyflie``;
-``flightlab mocap publish --from sim MISSION`` streams mocap poses over zenoh (``docs/mocap.md``).
+``flightlab mocap publish --from sim MISSION`` streams mocap poses over zenoh (``docs/mocap.md``);
+``flightlab sweep SWEEP.yaml`` trains a sweep file's runs as Ray tasks (``docs/sweeps.md``).
 
 Exit codes (see :mod:`flightlab.errors`): 0 completed, 1 internal error, 2 bad input,
 3 completed with safety violations, 4 aborted (vehicles brought to a safe state),
@@ -47,7 +48,7 @@ EPILOG = (
     "exit codes: 0 completed, 1 internal error, 2 bad input, 3 completed with safety "
     "violations, 4 aborted (vehicles brought to a safe state), 5 completed with a deadlock "
     "(an episode ended with the agents stuck short of their goals), 6 not cleared by the "
-    "pre-flight checklist, 130 interrupted (Ctrl-C), "
+    "pre-flight checklist, 7 a sweep's run failed, 130 interrupted (Ctrl-C), "
     "143 SIGTERM, 129 SIGHUP (landed; a second signal stops the motors), 141 output pipe "
     "closed early"
 )
@@ -711,6 +712,70 @@ def cmd_train(args: argparse.Namespace) -> int:
     return errors.EXIT_OK
 
 
+def cmd_sweep(args: argparse.Namespace) -> int:
+    """Run a sweep file's training runs as Ray tasks (or list them: ``--dry-run``)."""
+    from flightlab.sweep import load_sweep
+    from flightlab.sweep_index import SweepIndex
+
+    sweep = load_sweep(Path(args.sweep))
+    out = Path(args.out) if args.out else Path("runs") / "sweeps" / sweep.name
+    if args.address and (args.num_cpus or args.ray_temp_dir):
+        flag = "--num-cpus" if args.num_cpus else "--ray-temp-dir"
+        raise ConfigError(flag, "sizes the local Ray instance; not with --address (a cluster)")
+    if args.dry_run:
+        index = SweepIndex.open(out, sweep, create=False)
+        counts = ", ".join(f"{n} {state}" for state, n in index.counts().items() if n)
+        print(f"sweep {sweep.name}: {len(sweep.runs)} runs ({counts}) -> {out}")
+        shared = set.intersection(*(set(map(repr, r.overrides)) for r in sweep.runs))
+        if shared:
+            every = [(k, v) for k, v in sweep.runs[0].overrides if repr((k, v)) in shared]
+            print("  every run: " + ", ".join(f"{k}={short_repr(v, 40)}" for k, v in every))
+        for r in index.runs.values():
+            run = r.spec
+            settings = ", ".join(
+                f"{k}={short_repr(v, 40)}" for k, v in run.overrides if repr((k, v)) not in shared
+            )
+            print(
+                f"  {run.name}  arm {run.arm}  seed {run.seed}  episodes {run.episodes}  "
+                f"{Path(run.mission_file).name}{'  ' + settings if settings else ''}  [{r.state}]"
+            )
+        return errors.EXIT_OK
+    from flightlab.results import finish
+    from flightlab.sweep_ray import run_sweep
+
+    say = (lambda line: None) if args.quiet else (lambda line: print(line, file=sys.stderr))
+    try:
+        index = run_sweep(
+            sweep,
+            out,
+            address=args.address,
+            num_cpus=args.num_cpus,
+            temp_dir=args.ray_temp_dir,
+            say=say,
+            status_every_s=args.status_every,
+        )
+    except KeyboardInterrupt:
+        # Not interrupt_reason(err): Ray's wait turns the signal's exception into a plain
+        # KeyboardInterrupt, and the exit code (from main's guard) says which signal it was.
+        print(
+            "flightlab: interrupted; each running run keeps its last checkpoint; start the same "
+            f"command again to resume the sweep in {out}",
+            file=sys.stderr,
+        )
+        return errors.EXIT_INTERRUPTED
+    done = index.done_runs()
+    if done:
+        finish(out, done, print)
+    failed = [r for r in index.runs.values() if r.state == "failed"]
+    print(
+        f"sweep {sweep.name}: {len(done)} of {len(index.runs)} runs done, {len(failed)} failed; "
+        f"index {out / 'index.json'}" + (f", table {out / 'results.md'}" if done else "")
+    )
+    for r in failed:
+        print(f"  failed {r.spec.name}: {r.reason}")
+    return errors.EXIT_RUNS_FAILED if failed else errors.EXIT_OK
+
+
 def cmd_replay(args: argparse.Namespace) -> int:
     """Rebuild a flight's Rerun recording from its records."""
     from flightlab.telemetry.replay import replay_run
@@ -950,6 +1015,37 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--quiet", action="store_true", help="no progress lines")
     _add_rerun_args(train, "save", "recording.rrd in the run directory")
     train.set_defaults(func=cmd_train)
+
+    sw = sub.add_parser(
+        "sweep",
+        help="train a sweep file's runs (missions x arms x seeds x overrides) as Ray tasks",
+        epilog=EPILOG,
+    )
+    sw.add_argument(
+        "sweep", metavar="SWEEP", help="sweep YAML file, for example sweeps/paper-1000.yaml"
+    )
+    sw.add_argument("--out", help="the sweep's directory (default: runs/sweeps/<its name>)")
+    sw.add_argument(
+        "--address",
+        metavar="auto|HOST:PORT",
+        help="join this Ray cluster (default: a Ray instance of its own on this machine)",
+    )
+    sw.add_argument(
+        "--num-cpus", type=_positive_int, help="runs side by side on this machine (its cores)"
+    )
+    sw.add_argument("--ray-temp-dir", help="the local Ray instance's session files (Ray's default)")
+    sw.add_argument(
+        "--dry-run", action="store_true", help="list the runs and their states; run none"
+    )
+    sw.add_argument(
+        "--status-every",
+        type=_positive_float,
+        default=60.0,
+        metavar="S",
+        help="print the counts and the ETA at least every S seconds (60)",
+    )
+    sw.add_argument("--quiet", action="store_true", help="no progress lines")
+    sw.set_defaults(func=cmd_sweep)
 
     check = sub.add_parser("check", help="validate a mission and print it resolved", epilog=EPILOG)
     check.add_argument("mission", help="mission YAML file")

@@ -5,7 +5,10 @@ one-line doc in ``field(metadata=...)`` (built with :func:`spec`). :func:`parse`
 rejects unknown keys, checks types and ranges, and raises :class:`~flightlab.errors.ConfigError`
 whose ``path`` is the dotted path of the offending value (``agents[1].start``). Cross-field checks
 live in each class's ``__post_init__`` and raise ``ConfigError`` with a path relative to that
-class; :func:`parse` prefixes it.
+class; :func:`parse` prefixes it. Field types: ``bool``, ``int``, ``float``, ``str``, ``Literal``,
+tuples, config classes, ``X | None``, ``dict[str, X]`` (a mapping of names, each checked at
+``path.name``) and ``Any`` (plain data that a later step validates, such as a sweep's overrides of
+mission fields).
 
 The data may come from a hostile file, so every check is bounded: a string or a list longer than
 :data:`MAX_CHARS` or :data:`MAX_ITEMS` is rejected before it is walked, one longer than its
@@ -109,8 +112,10 @@ def _type_name(tp: Any) -> str:
         return f"a list of {len(args)} numbers" if all(a is float for a in args) else "a list"
     if origin in (Union, types.UnionType):
         return " or ".join(_type_name(a) for a in get_args(tp) if a is not type(None))
-    if dataclasses.is_dataclass(tp):
+    if dataclasses.is_dataclass(tp) or origin is dict:
         return "a mapping"
+    if tp is Any:
+        return "a value"
     return {float: "a number", int: "an integer", bool: "true or false", str: "a string"}.get(
         tp, str(tp)
     )
@@ -158,6 +163,13 @@ def _convert(tp: Any, value: Any, path: str) -> Any:
         return tuple(_convert(a, v, join(path, i)) for i, (a, v) in enumerate(zip(args, value)))
     if dataclasses.is_dataclass(tp):
         return parse(tp, value, path)
+    if origin is dict:
+        return _convert_mapping(get_args(tp)[1], value, path)
+    if tp is Any:
+        # Plain data passed on as it is, for a later validation that knows its type (a sweep's
+        # overrides of mission fields); only its size is bounded here.
+        _check_len(value, path)
+        return value
     if tp is bool:
         if not isinstance(value, bool):
             raise ConfigError(path, f"must be true or false, got {short_repr(value)}")
@@ -178,6 +190,22 @@ def _convert(tp: Any, value: Any, path: str) -> Any:
         _check_len(value, path)
         return value
     raise TypeError(f"unsupported config type {tp} at {path}")
+
+
+def _convert_mapping(value_tp: Any, value: Any, path: str) -> dict[str, Any]:
+    """A ``dict[str, T]`` field: a mapping of non-empty string keys (field names, dotted paths)
+    to values of type ``T``, each checked at ``path.key``."""
+    if not isinstance(value, dict):
+        raise ConfigError(path, f"must be a mapping of names to values, got {short_repr(value)}")
+    _check_len(list(value), path)
+    out = {}
+    for key, item in value.items():
+        kpath = join(path, key_text(key))
+        if not isinstance(key, str) or not key:
+            raise ConfigError(kpath, "keys here must be non-empty strings")
+        _check_len(key, kpath)
+        out[key] = _convert(value_tp, item, kpath)
+    return out
 
 
 def _check_range(meta: typing.Mapping[str, Any], value: Any, path: str) -> None:
@@ -227,4 +255,6 @@ def to_data(obj: Any) -> Any:
         return {f.name: to_data(getattr(obj, f.name)) for f in dataclasses.fields(obj) if f.init}
     if isinstance(obj, tuple):
         return [to_data(v) for v in obj]
+    if isinstance(obj, dict):
+        return {k: to_data(v) for k, v in obj.items()}
     return obj

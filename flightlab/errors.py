@@ -24,6 +24,9 @@ EXIT_DEADLOCK = 5
 #: Not cleared to fly: ``flightlab checklist`` found a failing check, or ``flightlab fly
 #: --backend crazyflie`` found no passing checklist of the mission and vehicles (nothing spun).
 EXIT_NOT_CLEARED = 6
+#: ``flightlab sweep`` ended with at least one run failed (the others done); the sweep's index
+#: and its progress lines give each failed run's reason, and starting it again retries them.
+EXIT_RUNS_FAILED = 7
 #: The operator interrupted the flight (Ctrl-C); every vehicle was landed or stopped.
 EXIT_INTERRUPTED = 130
 #: SIGTERM (a service manager, ``docker stop``, a CI timeout) ended the command as Ctrl-C would:

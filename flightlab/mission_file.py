@@ -46,8 +46,9 @@ class _MissionLoader(yaml.SafeLoader):
     values (parsing stops there: the scanner and parser are lazy), values it cannot construct (a
     5000-digit integer, the 13th month) reported at their line."""
 
-    def __init__(self, stream: str) -> None:
+    def __init__(self, stream: str, kind: str = "mission file") -> None:
         super().__init__(stream)
+        self.kind = kind
         self._depth = 0
         self._nodes = 0
 
@@ -58,7 +59,7 @@ class _MissionLoader(yaml.SafeLoader):
                 None,
                 None,
                 f"alias *{short_text(event.anchor, 40)}: aliases are not allowed in a "
-                "mission file; write the value out",
+                f"{self.kind}; write the value out",
                 event.start_mark,
             )
         if self._depth >= MAX_YAML_DEPTH:
@@ -73,7 +74,8 @@ class _MissionLoader(yaml.SafeLoader):
             raise ComposerError(
                 None,
                 None,
-                f"more than {MAX_YAML_NODES} values (a mission has a few hundred); shorten it",
+                f"more than {MAX_YAML_NODES} values (a mission has a few hundred, a sweep "
+                "fewer); shorten it",
                 self.peek_event().start_mark,
             )
         self._depth += 1
@@ -126,8 +128,9 @@ def _file_kind(mode: int) -> str | None:
     return None if stat.S_ISREG(mode) else "not a regular file"
 
 
-def _read_mission_text(p: Path) -> str:
-    """The text of a mission file: a regular file of at most MAX_MISSION_BYTES, UTF-8.
+def _read_mission_text(p: Path, kind: str = "mission file") -> str:
+    """The text of a mission file (or another ``kind`` of flightlab YAML file): a regular file of
+    at most MAX_MISSION_BYTES, UTF-8.
 
     Never blocks: what ``p`` is (a FIFO, a device, a directory) is checked before it is opened,
     and again on the open file (O_NONBLOCK), in case it was swapped in between.
@@ -138,13 +141,13 @@ def _read_mission_text(p: Path) -> str:
         return ConfigError("", problem, src)
 
     def check(st: os.stat_result) -> None:
-        kind = _file_kind(st.st_mode)
-        if kind:
-            raise fail(f"is {kind}, not a mission file; give the path of a YAML file")
+        what = _file_kind(st.st_mode)
+        if what:
+            raise fail(f"is {what}, not a {kind}; give the path of a YAML file")
         if st.st_size > MAX_MISSION_BYTES:
             raise fail(
                 f"is {st.st_size} bytes, above the limit of {MAX_MISSION_BYTES} bytes "
-                f"({MAX_MISSION_BYTES // 1024} KiB) for a mission file; a mission is a few "
+                f"({MAX_MISSION_BYTES // 1024} KiB) for a {kind}; a mission is a few "
                 "kilobytes of YAML"
             )
 
@@ -155,14 +158,14 @@ def _read_mission_text(p: Path) -> str:
             check(os.fstat(fh.fileno()))
             raw = fh.read(MAX_MISSION_BYTES + 1)
     except FileNotFoundError:
-        raise fail(f"mission file not found; check the path ({p})") from None
+        raise fail(f"{kind} not found; check the path ({p})") from None
     except (OSError, ValueError) as err:
         reason = getattr(err, "strerror", None) or str(err)
         raise fail(f"cannot read the file ({reason}); check the path and its permissions") from None
     if len(raw) > MAX_MISSION_BYTES:
         raise fail(
             f"is more than {MAX_MISSION_BYTES} bytes ({MAX_MISSION_BYTES // 1024} KiB), the limit "
-            "for a mission file"
+            f"for a {kind}"
         )
     try:
         return raw.decode("utf-8")
@@ -170,15 +173,21 @@ def _read_mission_text(p: Path) -> str:
         raise fail(f"is not UTF-8 text (byte {err.start}); save it as UTF-8") from None
 
 
-def read_mission_file(p: Path) -> Any:
-    """The plain data (dicts, lists, scalars) of the mission file at ``p``, not yet validated."""
-    text = _read_mission_text(p)
+def read_mission_file(p: Path, kind: str = "mission file") -> Any:
+    """The plain data (dicts, lists, scalars) of the mission file at ``p``, not yet validated
+    (``kind``: what the file is, in messages: a sweep file is read the same way)."""
+    text = _read_mission_text(p, kind)
+    loader = _MissionLoader(text, kind)
     try:
-        return yaml.load(text, Loader=_MissionLoader)  # noqa: S506 - a SafeLoader subclass
+        return loader.get_single_data()
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
         context, problem = getattr(err, "context", None), getattr(err, "problem", None)
         problem = short_text(", ".join(filter(None, (context, problem))) or str(err), 200)
-        kind = "YAML syntax error" if isinstance(err, (ScannerError, ParserError)) else "YAML error"
-        raise ConfigError("", f"{kind}{where}: {problem}", str(p)) from None
+        label = (
+            "YAML syntax error" if isinstance(err, (ScannerError, ParserError)) else "YAML error"
+        )
+        raise ConfigError("", f"{label}{where}: {problem}", str(p)) from None
+    finally:
+        loader.dispose()

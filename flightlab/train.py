@@ -118,6 +118,8 @@ class Trainer:
         self.goto_rate: float | None = None
         #: The metrics of the last gradient update (for the progress line).
         self.last_metrics: dict[str, float] = {}
+        #: The episodes the checkpoint held when :meth:`run` resumed it (None: not resumed).
+        self.resumed_from: int | None = None
         #: Shows finished episodes and every fit of the learned CBF (``flightlab train --rerun``).
         self.telemetry: TrainingTelemetry = NullTrainingTelemetry()
 
@@ -295,6 +297,11 @@ class Trainer:
             resume = False
         if resume:
             self.load()
+            self.resumed_from = len(self.episodes)
+            self.progress(
+                f"[{self.arm} seed {self.seed}] resumed from {self.out_dir / 'checkpoint.pt'}: "
+                f"{len(self.episodes)} episodes, {self.batches} batches"
+            )
         else:
             (self.out_dir / "episodes.jsonl").write_text("")
             (self.out_dir / "evals.jsonl").write_text("")
