@@ -2,7 +2,8 @@
 tasks) against the process pool of ``bench/paper_experiments.py`` (``multiprocessing`` spawn,
 ``imap_unordered``, one ``Trainer`` per run), the same runs on the same machine in this run.
 
-The table: collision and connectivity × rl and cbf+shield × ``--seeds`` seeds, ``--episodes``
+The table: collision and connectivity × rl and cbf+shield × ``--seeds`` seeds, or with
+``--paper`` the 24 runs of ``sweeps/paper-1000.yaml`` (the docs' full table), at ``--episodes``
 episodes a run, with tests/test_sweep.py's tiny training settings (``--full``: the shipped
 missions' own settings), ``--jobs`` runs side by side. Each side is a fresh process timed from
 its start to its table and plots written: the pool as the paper script runs it, the sweep as
@@ -10,8 +11,8 @@ its start to its table and plots written: the pool as the paper script runs it, 
 stop alone (``ray.init`` of a local instance, ``ray.shutdown``) are timed apart. The load average
 is printed before each side: other jobs on the machine slow both.
 
-Run: ``python bench/bench_sweep.py [--episodes 20] [--seeds 2] [--jobs 2] [--full]`` (needs the
-``sweep`` extra).
+Run: ``python bench/bench_sweep.py [--episodes 20] [--seeds 2 | --paper] [--jobs 2] [--full]``
+(needs the ``sweep`` extra).
 """
 
 from __future__ import annotations
@@ -47,10 +48,14 @@ TINY = {
 }
 
 
-def sweep_file(path: Path, episodes: int, seeds: int, full: bool) -> Path:
-    data = {
-        "name": "bench",
-        "groups": [
+def sweep_file(path: Path, episodes: int, seeds: int, full: bool, paper: bool) -> Path:
+    if paper:  # the shipped table's groups, each at ``episodes``, missions made absolute
+        groups = yaml.safe_load((ROOT / "sweeps" / "paper-1000.yaml").read_text())["groups"]
+        for g in groups:
+            g["missions"] = [str((ROOT / "sweeps" / m).resolve()) for m in g["missions"]]
+            g["episodes"] = [episodes]
+    else:
+        groups = [
             {
                 "missions": [
                     str(ROOT / "missions" / f"{m}.yaml") for m in ("collision", "connectivity")
@@ -59,8 +64,8 @@ def sweep_file(path: Path, episodes: int, seeds: int, full: bool) -> Path:
                 "seeds": list(range(seeds)),
                 "episodes": [episodes],
             }
-        ],
-    }
+        ]
+    data = {"name": "bench", "groups": groups}
     if not full:
         data["overrides"] = TINY
     path.write_text(yaml.safe_dump(data, sort_keys=False))
@@ -103,14 +108,17 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=2)
     ap.add_argument("--jobs", type=int, default=2)
     ap.add_argument("--full", action="store_true", help="the missions' own training settings")
+    ap.add_argument("--paper", action="store_true", help="the runs of sweeps/paper-1000.yaml")
     ap.add_argument("--pool", nargs=2, metavar=("SWEEP", "OUT"), help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.pool:
         pool(Path(args.pool[0]), Path(args.pool[1]), args.jobs)
         return
     work = Path(tempfile.mkdtemp(prefix="bench-sweep-"))
-    path = sweep_file(work / "bench.yaml", args.episodes, args.seeds, args.full)
-    n = 4 * args.seeds
+    path = sweep_file(work / "bench.yaml", args.episodes, args.seeds, args.full, args.paper)
+    from flightlab.sweep import load_sweep
+
+    n = len(load_sweep(path).runs)
     print(
         f"{n} runs of {args.episodes} episodes ({'mission' if args.full else 'tiny'} settings), "
         f"{args.jobs} side by side, {os.cpu_count()} CPUs"

@@ -9,6 +9,7 @@ Crazyflies with the matching fault knobs.
 from __future__ import annotations
 
 import math
+import re
 import time
 
 import numpy as np
@@ -324,7 +325,9 @@ def test_a_vehicle_clock_outside_the_tolerance_lands_naming_the_vehicle(tmp_path
     ev = [e for e in events(run_dir) if e["kind"] == "clock_rate"]
     assert len(ev) == 1 and ev[0]["agent"] == 1 and ev[0]["response"] == "land"
     assert server.uris[1] in ev[0]["message"] and "cf2" in ev[0]["message"]
-    assert "10.0 % slow" in ev[0]["message"]
+    # The fitted rate, from timestamps that jitter with the host's load: 10 % slow, to 0.5 %.
+    slow = re.search(r"runs (\d+\.\d) % slow", ev[0]["message"])
+    assert slow and abs(float(slow.group(1)) - 10.0) <= 0.5, ev[0]["message"]
     s = summary(run_dir)
     assert "stale_state" not in s["watchdog_trips"]  # the map follows it: flagged, not held
     assert events(run_dir)[-1]["kind"] == "landing"

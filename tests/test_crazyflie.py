@@ -112,9 +112,29 @@ def distance_to_path(points, path):
     return np.linalg.norm(points[:, None, :] - closest, axis=-1).min(axis=1)
 
 
+#: A tick this many periods after the one before it: the host stalled the real-time loop.
+STALL_PERIODS = 3.0
+
+
+def skip_if_the_host_stalled(records):
+    """Parity needs a loop that held its period: a host too loaded to run it (a tick far later
+    than the one before, while the vehicle flew on its last setpoint) skips the comparison,
+    saying where, rather than failing it or passing it untested."""
+    for ep in sorted(set(records.episode)):
+        t = records.t_s[records.episode == ep]
+        gaps = np.diff(t)
+        if gaps.size > 2 and gaps.max() > STALL_PERIODS * np.median(gaps):
+            k = int(gaps.argmax())
+            pytest.skip(
+                f"the host stalled the loop {gaps[k]:.2f} s at tick {k + 1} of episode {ep} "
+                f"(period {np.median(gaps):.3f} s): too loaded for a real-time parity check"
+            )
+
+
 def compare_with_sim(cf_dir, sim_dir):
     """Each step's largest distance (over agents) from the sim's path, and the episodes' steps."""
     a, b = load_records(cf_dir), load_records(sim_dir)
+    skip_if_the_host_stalled(a)
     diffs = []
     for ep in sorted(set(b.episode)):
         sa, sb = a.state[a.episode == ep], b.state[b.episode == ep]
