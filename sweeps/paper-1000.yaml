@@ -1,5 +1,6 @@
 # The paper's table at the budget of docs/results.md: 1,000 training episodes per run.
 # flightlab sweep sweeps/paper-1000.yaml   (docs/sweeps.md)
+# Runs start in the order listed: the filtered arms, plain RL's first seed, then the rest.
 name: paper-1000
 description: >-
   The paper's three experiments at 1,000 episodes a run: collision and connectivity with the
@@ -11,10 +12,18 @@ groups:
     seeds: [0, 1, 2]
     episodes: [1000]
   - missions: [../missions/obstacles.yaml]
-    arms: [cbf+shield, cbf]
+    arms: [cbf+shield]
     seeds: [0, 1, 2]
     episodes: [1000]
   - missions: [../missions/collision.yaml, ../missions/connectivity.yaml]
     arms: [rl]
+    seeds: [0]
+    episodes: [1000]
+  - missions: [../missions/obstacles.yaml]
+    arms: [cbf]
     seeds: [0, 1, 2]
+    episodes: [1000]
+  - missions: [../missions/collision.yaml, ../missions/connectivity.yaml]
+    arms: [rl]
+    seeds: [1, 2]
     episodes: [1000]
