@@ -18,8 +18,15 @@ import numpy as np
 from flightlab.plant import HealthReport
 
 if TYPE_CHECKING:
-    from drivers.cf_link import Link
-    from drivers.crazyflie import CrazyfliePlant
+    from drivers.cf_link import Fleet, Link
+
+
+class LinkedPlant(Protocol):
+    """What a :class:`StateSource` reads of the Crazyflie plant: its connected links, in agent
+    order, and the fleet that holds their telemetry."""
+
+    links: list[Link]
+    fleet: Fleet
 
 
 class StateSource(Protocol):
@@ -34,7 +41,7 @@ class StateSource(Protocol):
     plain-data counts for the flight's records (empty where there are none).
     """
 
-    def start(self, plant: CrazyfliePlant) -> None: ...
+    def start(self, plant: LinkedPlant) -> None: ...
 
     def latest(self) -> tuple[np.ndarray, np.ndarray]: ...
 
@@ -51,7 +58,7 @@ class OnboardEstimate:
     def __init__(self) -> None:
         self._links: list[Link] = []
 
-    def start(self, plant: CrazyfliePlant) -> None:
+    def start(self, plant: LinkedPlant) -> None:
         """Read from ``plant``'s links (their telemetry is already streaming)."""
         self._links = plant.links
 

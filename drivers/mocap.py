@@ -48,7 +48,7 @@ from flightlab.settings.mocap import Mocap
 if TYPE_CHECKING:
     import zenoh
 
-    from drivers.crazyflie import CrazyfliePlant
+    from drivers.cf_state import LinkedPlant
 
 #: ``forward(pose)`` for one agent: sends the pose to its vehicle.
 Forward = Callable[[Pose], None]
@@ -142,7 +142,7 @@ class MocapSource:
             self.stop()
             raise
 
-    def start(self, plant: CrazyfliePlant) -> None:
+    def start(self, plant: LinkedPlant) -> None:
         """For the Crazyflie plant (its links connected): open, wait for every body's first
         pose, check each against its vehicle's own estimate, then forward poses to the
         vehicles. :class:`PlantError` on a missing or disagreeing body."""

@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import os
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any, Protocol
 
 import torch
 
@@ -21,7 +21,40 @@ from flightlab.errors import ConfigError, DataError
 from flightlab.learned_policy import CHECKPOINT_VERSION, load_training_checkpoint, torch_save_atomic
 
 if TYPE_CHECKING:
-    from flightlab.train import Trainer
+    import numpy as np
+
+    from flightlab.mission import Mission
+    from flightlab.settings.learning import TD3Config
+    from flightlab.td3 import TD3, ReplayBuffer
+    from safety.learned_aggregate import RuntimeWindow
+
+
+class Trainer(Protocol):
+    """What a checkpoint holds of a training run (:class:`flightlab.train.Trainer`)."""
+
+    base: Mission
+    arm: str
+    seed: int
+    out_dir: Path
+    cfg: TD3Config
+    n_obs: int
+    n_act: int
+    agent: TD3
+    buffer: ReplayBuffer
+    rng: np.random.Generator
+    episodes: list[dict[str, Any]]
+    evals: list[dict[str, Any]]
+    total_steps: int
+    batches: int
+    refits: int
+    wall_s: float
+    cpu_s: float
+    window: RuntimeWindow | None
+    window_init: tuple[np.ndarray, np.ndarray] | None
+    demo_transitions: int
+    best_actor: dict | None
+    best_score: tuple[float, float]
+    goto_rate: float | None
 
 
 def save(tr: Trainer) -> None:
