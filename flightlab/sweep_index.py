@@ -25,7 +25,7 @@ import os
 import shutil
 import socket
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -45,19 +45,21 @@ DRIVER_LOCK = ".sweep-driver.lock"
 
 
 @contextlib.contextmanager
-def driver_lock(sweep_dir: Path) -> Iterator[None]:
-    """Hold the sweep's directory for this driver, or raise :class:`ConfigError` if another
-    ``flightlab sweep`` holds it (the kernel lets go of a killed driver's lock)."""
-    sweep_dir.mkdir(parents=True, exist_ok=True)
-    with open(sweep_dir / DRIVER_LOCK, "a+", encoding="utf-8") as fh:
-        try:
-            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            fh.seek(0)
-            holder = " ".join(fh.read().split())[:80] or "another process"
-            raise ConfigError(
-                "--out", f"{sweep_dir} is being run by another flightlab sweep ({holder})"
-            ) from None
+def held_lock(path: Path, busy: Callable[[str], Exception], wait_s: float = 0.0) -> Iterator[None]:
+    """Hold ``path`` (``flock``, the holder's pid and host written into it), trying for up to
+    ``wait_s`` s; if another process still holds it, raise ``busy(what it wrote)``. The kernel
+    lets go of a killed holder's lock."""
+    with open(path, "a+", encoding="utf-8") as fh:
+        deadline = time.monotonic() + wait_s
+        while True:
+            try:
+                fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() >= deadline:
+                    fh.seek(0)
+                    raise busy(fh.read()) from None
+                time.sleep(0.5)
         fh.seek(0)
         fh.truncate()
         fh.write(f"pid {os.getpid()} on {socket.gethostname()}\n")
@@ -66,6 +68,22 @@ def driver_lock(sweep_dir: Path) -> Iterator[None]:
             yield
         finally:
             fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
+
+
+@contextlib.contextmanager
+def driver_lock(sweep_dir: Path) -> Iterator[None]:
+    """Hold the sweep's directory for this driver, or raise :class:`ConfigError` if another
+    ``flightlab sweep`` holds it (the kernel lets go of a killed driver's lock)."""
+    sweep_dir.mkdir(parents=True, exist_ok=True)
+
+    def busy(text: str) -> ConfigError:
+        holder = " ".join(text.split())[:80] or "another process"
+        return ConfigError(
+            "--out", f"{sweep_dir} is being run by another flightlab sweep ({holder})"
+        )
+
+    with held_lock(sweep_dir / DRIVER_LOCK, busy):
+        yield
 
 
 def now_text() -> str:

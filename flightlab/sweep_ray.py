@@ -26,7 +26,6 @@ Example::
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import logging
 import os
 import secrets
@@ -49,6 +48,7 @@ from flightlab.sweep_index import (
     SweepIndex,
     driver_lock,
     finished_summary,
+    held_lock,
     now_text,
     read_heartbeat,
 )
@@ -86,30 +86,16 @@ def _run_lock(run_dir: Path, wait_s: float = LOCK_WAIT_S) -> Iterator[None]:
     """Hold ``run_dir/.sweep.lock`` (``flock``) while a run trains: a task of an earlier session
     still alive (its driver killed, its worker not yet stopped) and a new one never write one
     run directory at once."""
-    path = run_dir / ".sweep.lock"
-    with open(path, "a+", encoding="utf-8") as fh:
-        deadline = time.monotonic() + wait_s
-        while True:
-            try:
-                fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-                break
-            except BlockingIOError:
-                if time.monotonic() > deadline:
-                    fh.seek(0)
-                    holder = short_text(fh.read(), 80) or "another process"
-                    raise DataError(
-                        f"{run_dir}: in use by {holder} for more than {wait_s:.0f} s; stop it, "
-                        "then start the sweep again"
-                    ) from None
-                time.sleep(0.5)
-        fh.seek(0)
-        fh.truncate()
-        fh.write(f"pid {os.getpid()} on {socket.gethostname()}\n")
-        fh.flush()
-        try:
-            yield
-        finally:
-            fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
+
+    def busy(text: str) -> DataError:
+        holder = short_text(text, 80) or "another process"
+        return DataError(
+            f"{run_dir}: in use by {holder} for more than {wait_s:.0f} s; stop it, "
+            "then start the sweep again"
+        )
+
+    with held_lock(run_dir / ".sweep.lock", busy, wait_s):
+        yield
 
 
 def _node_id() -> str | None:
