@@ -16,6 +16,13 @@ finding             when                                                   repor
                     Kalman filter that reset itself after a flip jumps     after
                     by metres); untrusted until back within                ``watchdog.
                     ``jump_slack_m`` of the last trusted sample            estimate_land_s``)
+                    (or of a fresh external pose)
+``correction``      a sample that would be a jump went toward an external  counted only
+                    pose the vehicle was sent and no further (on the way
+                    from the last trusted sample to the pose, within the
+                    bounds above for their time apart; the pose measured
+                    within ``reference_age_s``, :meth:`EstimateIntegrity.
+                    reference`): the estimator fusing it after a gap
 ``estimate_motion`` over the last ``motion_window_s`` of streamed          ``warn`` once; the
                     commands, the estimate moved further from where the    estimate untrusted
                     commands lead than ``motion_slack_m`` +                while it disagrees
@@ -34,6 +41,7 @@ Example::
     mon = EstimateIntegrity("cf1 (udp://127.0.0.1:40123)", 0, limits_for(0.5, mission.crazyflie))
     mon.sample(t_s, x_m, y_m, z_m, yaw_rad)     # every telemetry sample
     mon.command(t_s, v_m_s, omega_rad_s)        # every streamed command
+    mon.reference(t_s, x_m, y_m, z_m)           # every external pose sent (mocap.forward)
     ok, reports = mon.status(now)               # once a tick
 """
 
@@ -60,6 +68,8 @@ MOTION_WINDOW_S = 2.0
 #: m, plus MOTION_SHARE of the commanded path (the firmware's tracking lag and gain, turns).
 MOTION_SLACK_M = 0.3
 MOTION_SHARE = 0.4
+#: An external pose measured this long before or after a sample may vouch for it, s.
+REFERENCE_AGE_S = 0.2
 
 
 @dataclass(frozen=True)
@@ -72,6 +82,7 @@ class IntegrityLimits:
     motion_window_s: float = MOTION_WINDOW_S
     motion_slack_m: float = MOTION_SLACK_M
     motion_share: float = MOTION_SHARE
+    reference_age_s: float = REFERENCE_AGE_S
 
 
 def limits_for(max_command_m_s: float, cfg: CrazyflieConfig) -> IntegrityLimits:
@@ -91,13 +102,15 @@ class EstimateIntegrity:
         self.label = label
         self.agent = agent
         self.limits = limits
-        #: Jumps and motion disagreements found.
+        #: Jumps and motion disagreements found; jumps onto an external pose (corrections).
         self.jumps = 0
         self.disagreements = 0
+        self.corrections = 0
         #: What made the estimate untrusted last (for messages; empty while never).
         self.why = ""
         self._anchor: tuple[float, float, float, float] | None = None  # t, x, y, z
         self._jump_s: float | None = None
+        self._reference: tuple[float, float, float, float] | None = None  # t, x, y, z
         self._motion_bad = False
         self._samples: collections.deque[tuple[float, float, float, float]] = collections.deque()
         self._commands: collections.deque[tuple[float, float, float, float]] = collections.deque()
@@ -123,7 +136,12 @@ class EstimateIntegrity:
             up = abs(z_m - anchor[3])
             allowed = lim.max_speed_m_s * dt + lim.jump_slack_m
             allowed_up = lim.max_climb_m_s * dt + lim.jump_slack_m
-            if flat > allowed or up > allowed_up:
+            toward = (flat > allowed or up > allowed_up) and self._toward_reference(
+                t_s, (x_m, y_m, z_m)
+            )
+            if toward:
+                self.corrections += 1
+            elif flat > allowed or up > allowed_up:
                 self._jump_s = t_s
                 self.jumps += 1
                 self.why = (
@@ -143,7 +161,7 @@ class EstimateIntegrity:
                 )
         elif anchor is not None:
             back = math.dist((x_m, y_m, z_m), anchor[1:])
-            if back <= lim.jump_slack_m:
+            if back <= lim.jump_slack_m or self._on_reference(t_s, (x_m, y_m, z_m)):
                 self._jump_s = None
         if self._jump_s is None:
             self._anchor = (t_s, x_m, y_m, z_m)
@@ -151,6 +169,43 @@ class EstimateIntegrity:
         self._samples.append((t_s, x_m, y_m, yaw_rad))
         while len(self._samples) > 2 and self._samples[1][0] < t_s - 2.0 * lim.motion_window_s:
             self._samples.popleft()
+
+    def reference(self, t_s: float, x_m: float, y_m: float, z_m: float) -> None:
+        """An external pose the vehicle was sent (its estimator fuses it), measured at ``t_s``:
+        an estimate that lands on it is corrected, not reset. Safe from another thread."""
+        if all(math.isfinite(v) for v in (t_s, x_m, y_m, z_m)):
+            self._reference = (t_s, x_m, y_m, z_m)  # one assignment: read whole or not at all
+
+    def _toward_reference(self, t_s: float, sample: tuple[float, float, float]) -> bool:
+        """Whether the step from the last trusted sample to ``sample`` (at ``t_s``) went toward
+        the latest external pose and no further (it lies on the way there, within the motion
+        bounds), the pose measured at most ``reference_age_s`` from the sample."""
+        ref, anchor, lim = self._reference, self._anchor, self.limits
+        if ref is None or anchor is None or abs(t_s - ref[0]) > lim.reference_age_s:
+            return False
+        dt = abs(t_s - ref[0])
+        a, r = anchor[1:], ref[1:]
+
+        def via(k: slice) -> float:  # how much longer the way anchor -> sample -> pose is
+            return math.dist(a[k], sample[k]) + math.dist(sample[k], r[k]) - math.dist(a[k], r[k])
+
+        flat, up = via(slice(0, 2)), via(slice(2, 3))
+        return (
+            flat <= lim.max_speed_m_s * dt + lim.jump_slack_m
+            and up <= lim.max_climb_m_s * dt + lim.jump_slack_m
+        )
+
+    def _on_reference(self, t_s: float, sample: tuple[float, float, float]) -> bool:
+        """Whether ``sample`` (at ``t_s``) is within the motion bounds of the latest external
+        pose, measured at most ``reference_age_s`` from it."""
+        ref, lim = self._reference, self.limits
+        if ref is None or abs(t_s - ref[0]) > lim.reference_age_s:
+            return False
+        dt = abs(t_s - ref[0])
+        return (
+            math.dist(sample[:2], ref[1:3]) <= lim.max_speed_m_s * dt + lim.jump_slack_m
+            and abs(sample[2] - ref[3]) <= lim.max_climb_m_s * dt + lim.jump_slack_m
+        )
 
     def command(self, t_s: float, v_m_s: float, omega_rad_s: float) -> None:
         """A streamed command sent at ``t_s``, flown along the estimate's heading then."""
@@ -161,8 +216,12 @@ class EstimateIntegrity:
             self._commands.popleft()
 
     def counts(self) -> dict[str, int]:
-        """What was found, for the records: ``jumps``, ``disagreements``."""
-        return {"jumps": self.jumps, "disagreements": self.disagreements}
+        """What was found, for the records: ``jumps``, ``disagreements``, ``corrections``."""
+        return {
+            "jumps": self.jumps,
+            "disagreements": self.disagreements,
+            "corrections": self.corrections,
+        }
 
     def unconfirmed_landing(self, z_m: float) -> str:
         """Why a landing with this estimate (its height ``z_m`` now) is not confirmed."""

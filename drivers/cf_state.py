@@ -18,15 +18,18 @@ import numpy as np
 from flightlab.plant import HealthReport
 
 if TYPE_CHECKING:
+    from drivers.cf_integrity import EstimateIntegrity
     from drivers.cf_link import Fleet, Link
 
 
 class LinkedPlant(Protocol):
     """What a :class:`StateSource` reads of the Crazyflie plant: its connected links, in agent
-    order, and the fleet that holds their telemetry."""
+    order, the fleet that holds their telemetry, and the monitors of their own estimates (told
+    of every external pose a source sends, :meth:`EstimateIntegrity.reference`)."""
 
     links: list[Link]
     fleet: Fleet
+    integrity: list[EstimateIntegrity]
 
 
 class StateSource(Protocol):

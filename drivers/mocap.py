@@ -48,10 +48,12 @@ from flightlab.settings.mocap import Mocap
 if TYPE_CHECKING:
     import zenoh
 
+    from drivers.cf_integrity import EstimateIntegrity
     from drivers.cf_state import LinkedPlant
 
-#: ``forward(pose)`` for one agent: sends the pose to its vehicle.
-Forward = Callable[[Pose], None]
+#: ``forward(pose, t_s)`` for one agent: sends the pose, measured at ``t_s`` (plant clock, s), to
+#: its vehicle.
+Forward = Callable[[Pose, float], None]
 
 
 def agreement_problem(
@@ -153,8 +155,8 @@ class MocapSource:
             self.check_agreement(own)
             if self.cfg.forward:
                 for lk in plant.links:
-                    cf = lk.cf
-                    self.set_forward(lk.index, lambda p, cf=cf: _send_extpose(cf, p))
+                    send = _extpose_sender(lk.cf, plant.integrity[lk.index])
+                    self.set_forward(lk.index, send)
         except BaseException:
             self.stop()
             raise
@@ -269,14 +271,22 @@ class MocapSource:
             self._state[i] = (pose.position[0], pose.position[1], pose.yaw_rad)
             self._stamp[i] = rx - age
             forward = self._forward[i] if self.health[i].trusted else None
+            stamp = self._stamp[i]
         if forward is not None:
-            forward(pose)
+            forward(pose, stamp)
             with self.lock:
                 self.forwarded[i] += 1
 
 
-def _send_extpose(cf: object, pose: Pose) -> None:
-    """One external pose to a Crazyflie (CRTP localization port, generic channel, EXT_POSE)."""
-    x, y, z = pose.position
-    qx, qy, qz, qw = pose.quat
-    cf.extpos.send_extpose(x, y, z, qx, qy, qz, qw)  # type: ignore[attr-defined]
+def _extpose_sender(cf: object, integrity: EstimateIntegrity) -> Forward:
+    """A :data:`Forward` that sends each pose to the Crazyflie ``cf`` as an external pose (CRTP
+    localization port, generic channel, EXT_POSE), and tells its estimate's monitor, which
+    then takes a jump of the estimate onto the pose for the estimator fusing it."""
+
+    def send(pose: Pose, t_s: float) -> None:
+        x, y, z = pose.position
+        qx, qy, qz, qw = pose.quat
+        cf.extpos.send_extpose(x, y, z, qx, qy, qz, qw)  # type: ignore[attr-defined]
+        integrity.reference(t_s, x, y, z)
+
+    return send

@@ -58,12 +58,17 @@ class PublishFaults:
     bad_at_s: float | None = None
     bad_kind: str = "version"
     bad_every: int = 0
+    #: From this time on, publish nothing for ``gap_s`` (the bodies out of the cameras' view).
+    gap_at_s: float | None = None
+    gap_s: float = 0.5
 
     def __post_init__(self) -> None:
         if self.bad_kind not in ("version", "length"):
             raise ValueError(f"bad_kind must be 'version' or 'length', got {self.bad_kind!r}")
         if self.slow_rate_hz <= 0.0:
             raise ValueError(f"slow_rate_hz must be > 0, got {self.slow_rate_hz}")
+        if self.gap_s < 0.0:
+            raise ValueError(f"gap_s must be >= 0, got {self.gap_s}")
 
 
 class Truth(Protocol):
@@ -189,8 +194,10 @@ def stream(
                 for k in range(len(pub.bodies)):
                     pub.put(k, bad_payload(f.bad_kind, good), bad=True)
                 bad_count += 1
-        pub.publish(poses, t_meas, f.swap)
-        frames += 1
+        in_gap = f.gap_at_s is not None and f.gap_at_s <= since < f.gap_at_s + f.gap_s
+        if not in_gap:
+            pub.publish(poses, t_meas, f.swap)
+            frames += 1
         rate = f.slow_rate_hz if f.slow_at_s is not None and since >= f.slow_at_s else rate_hz
         next_t += 1.0 / rate
         if now > next_t + 1.0 / rate:

@@ -537,6 +537,8 @@ def cmd_mocap_publish(args: argparse.Namespace) -> int:
         swap=swap,
         bad_at_s=args.bad_payload_at,
         bad_kind=args.bad_kind,
+        gap_at_s=args.gap_at,
+        gap_s=args.gap_s,
     )
     listen = parse_mocap_flag(args.listen, "--listen") if args.listen else None
     listen = listen or (mission.mocap.connect[0] if mission.mocap.connect else "tcp/127.0.0.1:7447")
@@ -1013,6 +1015,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--bad-payload-at", type=_nonneg_float, help="fault: a wrong payload S s after take-off"
     )
     pub.add_argument("--bad-kind", choices=["version", "length"], default="version")
+    pub.add_argument("--gap-at", type=_nonneg_float, help="fault: no poses from S s after take-off")
+    pub.add_argument("--gap-s", type=_nonneg_float, default=0.5, help="the gap's length, s (0.5)")
     pub.set_defaults(func=cmd_mocap_publish)
 
     demos = sub.add_parser(

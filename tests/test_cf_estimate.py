@@ -138,6 +138,48 @@ def test_a_jump_no_vehicle_can_make_is_untrusted_until_the_estimate_is_back():
     assert mon.status(1.6) == (True, [])
 
 
+def test_a_jump_toward_a_fresh_external_pose_is_a_correction_and_stays_trusted():
+    """After 0.8 s without poses an estimate drifting 0.4 m/s (0.32 m) is pulled back toward
+    the pose just sent, all the way or half of it (an estimator's gain): it fused it (counted,
+    no report). The same step with no pose sent, onto a pose 0.3 s old, or away from the pose
+    is a jump."""
+    outcomes = {}
+    cases = {  # (the pose's time, its y), the estimate's y after the step
+        "onto": ((1.805, 0.0), 0.0),
+        "half way": ((1.805, 0.0), 0.16),
+        "no pose": (None, 0.0),
+        "stale pose": ((1.5, 0.0), 0.0),
+        "away": ((1.805, 0.0), 0.48),
+    }
+    for case, (ref, y_after) in cases.items():
+        mon = EstimateIntegrity("cf1", 0, LIMITS)
+        fly_straight(mon, 0.0, 1.0, v=0.0)
+        for k in range(81):  # 0.8 s drifting along +y, no pose sent
+            mon.sample(1.0 + 0.01 * k, 0.0, 0.4 * 0.01 * k, 0.5, 0.0)
+        if ref is not None:
+            mon.reference(ref[0], 0.0, ref[1], 0.5)
+        mon.sample(1.81, 0.0, y_after, 0.5, 0.0)  # 0.16-0.32 m in 10 ms: the bound is 0.11 m
+        ok, reports = mon.status(1.81)
+        outcomes[case] = (ok, [r.kind for r in reports], mon.jumps, mon.corrections)
+    assert outcomes["onto"] == outcomes["half way"] == (True, [], 0, 1)
+    for case in ("no pose", "stale pose", "away"):
+        assert outcomes[case] == (False, ["estimate_jump"], 1, 0), case
+
+
+def test_an_untrusted_estimate_on_a_fresh_external_pose_is_trusted_again():
+    mon = EstimateIntegrity("cf1", 0, LIMITS)
+    fly_straight(mon, 0.0, 1.0, v=0.0)
+    mon.sample(1.0, 2.0, 0.0, 0.5, 0.0)  # a reset: 2 m away, nothing sent there
+    assert not mon.status(1.0)[0]
+    mon.reference(1.5, 1.0, 0.0, 0.5)  # mocap says the vehicle is at x = 1 m
+    mon.sample(1.6, 2.0, 0.0, 0.5, 0.0)  # still on the reset's estimate: 1 m off the pose
+    assert not mon.status(1.6)[0]
+    mon.sample(1.65, 1.05, 0.0, 0.5, 0.0)  # fused: on the pose, far from the last trusted (0, 0)
+    assert mon.status(1.65) == (True, [])
+    mon.sample(2.5, 3.0, 0.0, 0.5, 0.0)  # the pose is 1 s old now: a jump again
+    assert not mon.status(2.5)[0] and mon.jumps == 2
+
+
 def test_a_small_step_and_a_fast_fall_are_no_jump():
     mon = EstimateIntegrity("cf1", 0, LIMITS)
     mon.sample(0.0, 0.0, 0.0, 0.5, 0.0)

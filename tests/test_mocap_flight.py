@@ -206,6 +206,26 @@ def test_external_poses_arrive_and_correct_a_drifting_estimator(tmp_path):
     assert_wrong_payloads_dropped_counted_reported_once(run_dir, "length", bad_sent)
 
 
+def test_a_gap_in_the_poses_holds_and_the_estimate_pulled_back_onto_them_is_trusted(tmp_path):
+    """0.8 s without poses while the estimates drift 0.4 m/s: the states age into a HOLD, and
+    when the poses return each estimator is pulled back onto them faster than a vehicle flies.
+    That is a correction (counted), not an estimator reset: the flight completes."""
+    path = short_mission(tmp_path, steps=80, low_rate_grace_s=3.0)  # the rate counts the gap
+    world = World(path, mp.PublishFaults(gap_at_s=0.5, gap_s=0.8))
+    for v in world.server.vehicles:
+        v.faults.estimate_drift_m_s = 0.4
+    try:
+        code, run_dir = fly_mocap(path, tmp_path, world)
+        landed_safely(world)
+    finally:
+        world.close()
+    s = summary(run_dir)
+    assert code == errors.EXIT_OK, s["reason"]
+    assert s["outcome"] == "completed" and s["watchdog_trips"].get("stale_state", 0) >= 1
+    for name, counts in s["plant"]["estimate"].items():
+        assert counts["corrections"] >= 1 and counts["jumps"] == 0, (name, counts)
+
+
 # -- the rehearsal: --backend sim --mocap zenoh ------------------------------------------------
 def test_the_sim_rehearsal_is_fed_from_zenoh_and_flies_the_sims_flight(tmp_path):
     """The sim's truth out over zenoh and back: two episodes of the obstacles mission's first 45
