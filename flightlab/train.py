@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -130,6 +131,8 @@ class Trainer:
 
         t = self.tcfg
         m = self.base.replace(episodes=Episodes(t.demo_episodes, self.base.episodes.max_steps))
+        # a run killed before its first checkpoint may have left them, whole or half-written
+        shutil.rmtree(self.out_dir / "demos", ignore_errors=True)
         demos, _ = record_demos(
             m,
             self.out_dir / "demos",

@@ -136,6 +136,22 @@ def test_resume_continues_exactly(tmp_path, from_expert):
             Trainer(off, "rl", 3, tmp_path / "part").run(episodes=8, resume=True)
 
 
+def test_a_run_killed_before_its_first_checkpoint_starts_over_and_flies_the_same(tmp_path):
+    """Killed after its demonstrations (recorded, the CBF fitted) and before a checkpoint: the
+    resumed run records them afresh in the same directory and flies what an unkilled run flies."""
+    m = tiny_mission()
+    full = Trainer(m, "cbf", 3, tmp_path / "full").run(episodes=4)
+    part = tmp_path / "part"
+    Trainer(m, "cbf", 3, part).run(episodes=4, stop_after_batches=1)
+    (part / "checkpoint.pt").unlink()  # as if killed before the checkpoint was written
+    again = Trainer(m, "cbf", 3, part)
+    resumed = again.run(episodes=4, resume=True)
+    assert again.resumed_from is None
+    a = [e["return"] for e in full.episodes]
+    b = [e["return"] for e in resumed.episodes]
+    np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
+
+
 def batches_of_four(tmp_path):
     """A tiny collision training mission file with batches of 4 episodes of 200 steps."""
     data = mission_data("collision")
