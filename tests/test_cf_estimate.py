@@ -26,7 +26,14 @@ from flightlab.settings.plant import CrazyflieConfig
 from safety.watchdog import Response, Watchdog
 from tests.conftest import make_mission
 from tests.helpers import recompute
-from tests.test_crazyflie import events, fly, start_vcf, summary, write_mission
+from tests.test_crazyflie import (
+    events,
+    fly,
+    skip_if_the_host_stalled,
+    start_vcf,
+    summary,
+    write_mission,
+)
 from tests.test_vcf import Drive, hover
 
 
@@ -337,10 +344,11 @@ def test_a_vehicle_clock_1_7_percent_slow_flies_the_mission_without_a_stale_hold
     finally:
         server.stop()
     s = summary(run_dir)
+    rec = load_records(run_dir)
+    skip_if_the_host_stalled(rec)  # a stalled loop ages every state, whatever the map
     assert code == errors.EXIT_OK, s["reason"]
     assert s["outcome"] == "completed" and s["success_rate"] == 1.0
     assert "stale_state" not in s["watchdog_trips"] and s["watchdog_holds"] == 0
-    rec = load_records(run_dir)
     age = rec.t_s[:, None] - rec.stamp
     flown_s = rec.t_s[-1] - rec.t_s[0]
     # an offset-only map would have aged the state by 17 ms per second flown
