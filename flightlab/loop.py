@@ -216,6 +216,7 @@ class ControlLoop:
         period = m.dt_s
         budget = m.watchdog.overrun_factor * period
         next_tick = self.clock.now()
+        due = None  # a period after the last tick's start (realtime pacing): this one's due
         ret = 0.0
         step = 0
         # What the last tick's proposals asked for and whether the chain rewrote them.
@@ -224,6 +225,8 @@ class ControlLoop:
         try:
             while True:
                 t0 = self.clock.now()
+                late_s = 0.0 if due is None else t0 - due
+                due = t0 + period if self.pacing == "realtime" else None
                 if step > 0:
                     obs = plant.observe()
                 task = self.task.outcome(obs.state, step, prev)
@@ -252,7 +255,7 @@ class ControlLoop:
                 if self.detector is not None:
                     intent = goal_intent(obs.state, proposed, self._goals, period)
                     changed = rewritten(proposed, result.action)
-                trips = self.watchdog.check(obs, compute_s)
+                trips = self.watchdog.check(obs, compute_s, late_s)
                 response = worst(trips)
                 for trip in trips:
                     acc.add_trip(trip.kind)

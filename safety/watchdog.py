@@ -7,6 +7,9 @@ trip                    when                                        response
 ======================  ==========================================  ===========
 ``deadline_overrun``    tick compute time > overrun_factor x period  ``WARN``;
                         ``max_consecutive_overruns`` in a row        ``LAND``
+``tick_late``           a real-time tick started > late_tick_s       ``WARN``
+                        after it was due (a stalled host, a long
+                        tick before it)
 ``stale_state``         an agent's state older than stale_hold_s     ``HOLD``;
                         older than stale_land_s                      ``LAND``
 ``geofence``            an agent beyond B by more than the margin    ``LAND``
@@ -27,7 +30,7 @@ the motors. ``LAND`` and ``STOP`` are unrecoverable: the flight is aborted.
 Example::
 
     dog = Watchdog(mission)
-    trips = dog.check(obs, compute_s=0.003)
+    trips = dog.check(obs, compute_s=0.003, late_s=0.0)
     response = worst(trips)
 """
 
@@ -86,10 +89,23 @@ class Watchdog:
         self._overruns = 0
         self._untrusted_since[:] = np.nan
 
-    def check(self, obs: Observation, compute_s: float) -> list[Trip]:
-        """All trips for this tick, given the observation and the tick's compute time (s)."""
+    def check(self, obs: Observation, compute_s: float, late_s: float = 0.0) -> list[Trip]:
+        """All trips for this tick, given the observation, the tick's compute time (s) and how
+        long after it was due the tick started (s; 0 where the loop keeps no schedule)."""
         lim = self.limits
         trips: list[Trip] = []
+        if lim.late_tick_s > 0.0 and late_s > lim.late_tick_s:
+            trips.append(
+                Trip(
+                    "tick_late",
+                    Response.WARN,
+                    None,
+                    f"tick started {late_s * 1e3:.0f} ms late (period "
+                    f"{self.period_s * 1e3:.0f} ms, watchdog.late_tick_s {lim.late_tick_s:g} s): "
+                    "the vehicles flew the last command meanwhile (a host that stalled the "
+                    "loop, or a long tick before it); fly on a less loaded machine",
+                )
+            )
         budget = lim.overrun_factor * self.period_s
         if compute_s > budget:
             self._overruns += 1

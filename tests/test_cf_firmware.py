@@ -58,8 +58,13 @@ def fly_build(tmp_path, capsys, faults=None, crazyflie=None, **vcf_options):
     return code, run_dir, snaps, printed
 
 
+#: Warnings about the host's timing (a loaded test machine), not about the vehicle.
+HOST_TIMING = ("deadline_overrun", "tick_late")
+
+
 def warn_events(run_dir):
-    return [e for e in events(run_dir) if e["response"] == "warn"]
+    """The flight's warnings, less the host's timing."""
+    return [e for e in events(run_dir) if e["response"] == "warn" and e["kind"] not in HOST_TIMING]
 
 
 # -- 1. log blocks from what the vehicle's TOC has ----------------------------------------------

@@ -67,6 +67,51 @@ def test_single_overruns_warn_and_fly_on(tmp_path):
     assert int((~rec.deadline_met).sum()) == 20
 
 
+class StallingClock(ManualClock):
+    """A manual clock whose ``stall_at``-th sleep wakes ``stall_s`` late (a stalled host)."""
+
+    def __init__(self, stall_at, stall_s):
+        super().__init__()
+        self.stall_at, self.stall_s, self.sleeps = stall_at, stall_s, 0
+
+    def sleep_until(self, t_s):
+        self.sleeps += 1
+        super().sleep_until(t_s + (self.stall_s if self.sleeps == self.stall_at else 0.0))
+
+
+@pytest.mark.parametrize("late_tick_s", [0.15, 0.0])
+def test_a_tick_the_host_started_late_warns_once_and_flies_on(tmp_path, late_tick_s):
+    """The host wakes the real-time loop 0.4 s late before its 11th tick: that tick warns,
+    naming how late it was; the one after is back on its (re-anchored) schedule. Nothing
+    warns where the check is off."""
+    m = make_mission(episodes={"count": 1, "max_steps": 40}, watchdog={"late_tick_s": late_tick_s})
+    clock = StallingClock(stall_at=10, stall_s=0.4)
+    result, rec, _ = fly(m, tmp_path, clock=clock, pacing="realtime")
+    assert result.outcome == "completed" and result.summary["deadline_misses"] == 0
+    late = [e for e in rec.events if e["kind"] == "tick_late"]
+    if late_tick_s == 0.0:
+        assert late == [] and "tick_late" not in result.summary["watchdog_trips"]
+        return
+    assert len(late) == 1 and late[0]["response"] == "warn" and late[0]["tick"] == 10
+    assert late[0]["message"].startswith("tick started 400 ms late (period 50 ms")
+    assert late[0]["t_s"] == pytest.approx(10 * m.dt_s + 0.4)  # due at 0.5 s, started at 0.9 s
+
+
+def test_a_long_tick_is_an_overrun_and_the_tick_after_it_late(tmp_path):
+    """In real time a tick that computes for 0.3 s is an overrun, and the next one starts late;
+    in lockstep (no schedule) it is only the overrun."""
+    m = make_mission(episodes={"count": 1, "max_steps": 40})
+    for pacing, expect in (
+        ("realtime", ["deadline_overrun", "tick_late"]),
+        ("lockstep", ["deadline_overrun"]),
+    ):
+        clock = ManualClock()
+        policy = SlowPolicy(m, clock, extra_s=0.3, every=15)
+        result, rec, _ = fly(m, tmp_path / pacing, policy, clock, pacing=pacing)
+        assert result.outcome == "completed"
+        assert kinds(rec, "warn") == expect * 2, pacing  # ticks 15 and 30 (and 16, 31)
+
+
 def test_consecutive_overruns_land(tmp_path):
     m = make_mission()
     clock = ManualClock()

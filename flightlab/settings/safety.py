@@ -25,6 +25,9 @@ class WatchdogLimits:
     overrun_factor: float = spec(1.0, lo=0.0, lo_open=True)
     #: This many consecutive overruns end the flight (land); fewer only warn.
     max_consecutive_overruns: int = spec(5, lo=1)
+    #: A real-time tick that starts this long (s) after it was due warns (``tick_late``): the
+    #: host did not run the loop, and the vehicles flew the last command meanwhile. 0: off.
+    late_tick_s: float = spec(0.15, lo=0.0)
     #: State older than this (s) holds a safe command for the tick.
     stale_hold_s: float = spec(0.2, lo=0.0, lo_open=True)
     #: State older than this (s) ends the flight (land).
