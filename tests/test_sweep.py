@@ -93,6 +93,14 @@ def test_a_sweep_is_the_product_of_each_groups_lists(tmp_path):
             ("obstacles", "cbf+shield"),
         }
         assert {r.seed for r in shipped.runs} == {0, 1, 2}
+    more = load_sweep(ROOT / "sweeps" / "paper-1000-seeds-3-4.yaml")  # five seeds, with the above
+    assert sorted((r.mission, r.arm, r.seed) for r in more.runs) == sorted(
+        (m, a, seed)
+        for m in ("collision", "connectivity")
+        for a in ("cbf", "cbf+shield")
+        for seed in (3, 4)
+    )
+    assert {r.episodes for r in more.runs} == {1000}
 
 
 @pytest.mark.parametrize(
