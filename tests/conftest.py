@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import math
+import signal
 from pathlib import Path
 from typing import Any
 
@@ -14,6 +15,21 @@ from flightlab.mission import Mission, mission_from_data
 
 ROOT = Path(__file__).resolve().parent.parent
 MISSIONS = sorted((ROOT / "missions").glob("*.yaml"))
+
+
+def _ignore(signum: int, frame: object) -> None:
+    """A handler that does nothing (unlike SIG_IGN, a process started from here resets it)."""
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    """A signal the suite was started ignoring (``nohup``: SIGHUP; a background job of a script:
+    SIGINT) would be ignored by every process a test starts, as flightlab keeps an ignored
+    signal ignored, and the tests that signal one would wait for nothing. Caught here by a handler
+    that does nothing instead, the suite still ignores it and its processes start with the
+    default."""
+    for s in (signal.SIGINT, signal.SIGHUP):
+        if signal.getsignal(s) is signal.SIG_IGN:
+            signal.signal(s, _ignore)
 
 
 def mission_data(name: str = "connectivity") -> dict[str, Any]:

@@ -476,7 +476,7 @@ def test_connect_streams_to_a_running_viewer_and_saves(tmp_path):
     rec = load_records(run)
     for path in (run / "recording.rrd", proxy_file):
         ticks, pos = column(rr.chunk.RrdReader(str(path)), "/world/agents", "Points3D:positions")
-        np.testing.assert_array_equal(ticks, rec.tick)
+        np.testing.assert_array_equal(ticks, rec.tick, err_msg=str(path.name))
         np.testing.assert_allclose(np.array(pos)[..., :2], rec.state[..., :2], atol=F32)
 
 
