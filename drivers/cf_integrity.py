@@ -134,16 +134,14 @@ class EstimateIntegrity:
             dt = max(t_s - anchor[0], 0.0)
             flat = math.hypot(x_m - anchor[1], y_m - anchor[2])
             up = abs(z_m - anchor[3])
-            allowed = lim.max_speed_m_s * dt + lim.jump_slack_m
-            allowed_up = lim.max_climb_m_s * dt + lim.jump_slack_m
-            toward = (flat > allowed or up > allowed_up) and self._toward_reference(
-                t_s, (x_m, y_m, z_m)
-            )
-            if toward:
+            jumped = not self._within_motion(dt, flat, up)
+            if jumped and self._toward_reference(t_s, (x_m, y_m, z_m)):
                 self.corrections += 1
-            elif flat > allowed or up > allowed_up:
+            elif jumped:
                 self._jump_s = t_s
                 self.jumps += 1
+                allowed = lim.max_speed_m_s * dt + lim.jump_slack_m
+                allowed_up = lim.max_climb_m_s * dt + lim.jump_slack_m
                 self.why = (
                     f"its estimate jumped {flat:.2f} m sideways and {up:.2f} m in height in "
                     f"{dt * 1e3:.0f} ms (it can move at most {allowed:.2f} m and "
@@ -176,36 +174,45 @@ class EstimateIntegrity:
         if all(math.isfinite(v) for v in (t_s, x_m, y_m, z_m)):
             self._reference = (t_s, x_m, y_m, z_m)  # one assignment: read whole or not at all
 
+    def _within_motion(self, dt_s: float, flat_m: float, up_m: float) -> bool:
+        """Whether ``flat_m`` sideways and ``up_m`` in height fit the fastest motion in
+        ``dt_s``, plus ``jump_slack_m``."""
+        lim = self.limits
+        return (
+            flat_m <= lim.max_speed_m_s * dt_s + lim.jump_slack_m
+            and up_m <= lim.max_climb_m_s * dt_s + lim.jump_slack_m
+        )
+
+    def _fresh_reference(self, t_s: float) -> tuple[float, tuple[float, float, float]] | None:
+        """The latest external pose, if measured at most ``reference_age_s`` from ``t_s``: the
+        time between them, s, and its ``(x, y, z)``."""
+        ref = self._reference
+        if ref is None or abs(t_s - ref[0]) > self.limits.reference_age_s:
+            return None
+        return abs(t_s - ref[0]), ref[1:]
+
     def _toward_reference(self, t_s: float, sample: tuple[float, float, float]) -> bool:
         """Whether the step from the last trusted sample to ``sample`` (at ``t_s``) went toward
-        the latest external pose and no further (it lies on the way there, within the motion
-        bounds), the pose measured at most ``reference_age_s`` from the sample."""
-        ref, anchor, lim = self._reference, self._anchor, self.limits
-        if ref is None or anchor is None or abs(t_s - ref[0]) > lim.reference_age_s:
+        a fresh external pose and no further: the way last trusted sample -> sample -> pose is
+        longer than the straight one by no more than the motion bounds allow."""
+        fresh, anchor = self._fresh_reference(t_s), self._anchor
+        if fresh is None or anchor is None:
             return False
-        dt = abs(t_s - ref[0])
-        a, r = anchor[1:], ref[1:]
+        dt, r = fresh
+        a = anchor[1:]
 
-        def via(k: slice) -> float:  # how much longer the way anchor -> sample -> pose is
+        def via(k: slice) -> float:
             return math.dist(a[k], sample[k]) + math.dist(sample[k], r[k]) - math.dist(a[k], r[k])
 
-        flat, up = via(slice(0, 2)), via(slice(2, 3))
-        return (
-            flat <= lim.max_speed_m_s * dt + lim.jump_slack_m
-            and up <= lim.max_climb_m_s * dt + lim.jump_slack_m
-        )
+        return self._within_motion(dt, via(slice(0, 2)), via(slice(2, 3)))
 
     def _on_reference(self, t_s: float, sample: tuple[float, float, float]) -> bool:
-        """Whether ``sample`` (at ``t_s``) is within the motion bounds of the latest external
-        pose, measured at most ``reference_age_s`` from it."""
-        ref, lim = self._reference, self.limits
-        if ref is None or abs(t_s - ref[0]) > lim.reference_age_s:
+        """Whether ``sample`` (at ``t_s``) is within the motion bounds of a fresh external pose."""
+        fresh = self._fresh_reference(t_s)
+        if fresh is None:
             return False
-        dt = abs(t_s - ref[0])
-        return (
-            math.dist(sample[:2], ref[1:3]) <= lim.max_speed_m_s * dt + lim.jump_slack_m
-            and abs(sample[2] - ref[3]) <= lim.max_climb_m_s * dt + lim.jump_slack_m
-        )
+        dt, r = fresh
+        return self._within_motion(dt, math.dist(sample[:2], r[:2]), abs(sample[2] - r[2]))
 
     def command(self, t_s: float, v_m_s: float, omega_rad_s: float) -> None:
         """A streamed command sent at ``t_s``, flown along the estimate's heading then."""

@@ -269,9 +269,8 @@ class MocapSource:
                 self.latency_s.append(rx_wall - pose.t_s)
             self._pose[i] = pose
             self._state[i] = (pose.position[0], pose.position[1], pose.yaw_rad)
-            self._stamp[i] = rx - age
+            self._stamp[i] = stamp = rx - age
             forward = self._forward[i] if self.health[i].trusted else None
-            stamp = self._stamp[i]
         if forward is not None:
             forward(pose, stamp)
             with self.lock:
