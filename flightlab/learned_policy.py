@@ -86,6 +86,8 @@ class LearnedPolicy:
             # before that setting delivered the latest weights).
             deliver = d["mission"].get("training", {}).get("deliver", "actor")
             latest = d["td3"]["actor_target" if deliver == "target" else "actor"]
+            if deliver == "average" and d.get("actor_average") is not None:
+                latest = d["actor_average"]
             actor.load_state_dict(d.get("best_actor") or latest)
         except (KeyError, RuntimeError, ValueError, TypeError, EOFError) as err:
             raise DataError(

@@ -208,6 +208,13 @@ def table(runs: list[Run]) -> str:
     return "\n".join(lines)
 
 
+def quarters_of(items: list[dict]) -> list[list[dict]]:
+    """``items`` in four consecutive parts whose lengths differ by at most one, every item in
+    one (the last evaluations of a run are in its last quarter)."""
+    bounds = [len(items) * k // 4 for k in range(5)]
+    return [items[a:b] for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+
+
 def per_run(runs: list[Run]) -> str:
     """One line per run: when it first reached 90 %, how many flight batches did, and the
     training success and interventions per quarter of the run (does it keep what it learned?)."""
@@ -218,8 +225,7 @@ def per_run(runs: list[Run]) -> str:
     for name, arm, variant, mine in rows_of(runs):
         for r in mine:
             eps = episodes_of(r)
-            q = max(1, len(eps) // 4)
-            quarters = [eps[i : i + q] for i in range(0, q * 4, q)]
+            quarters = quarters_of(eps)
             succ = ", ".join(f"{np.mean([e['success'] for e in x]):.0%}" for x in quarters if x)
             inter = ", ".join(
                 f"{np.mean([sum(e['interventions'].values()) for e in x]):.0f}"
@@ -229,11 +235,8 @@ def per_run(runs: list[Run]) -> str:
             to90 = r["episodes_to_90"] if r["episodes_to_90"] is not None else "never"
             evals_file = Path(r["run_dir"]) / "evals.jsonl"
             evals = [json.loads(x) for x in evals_file.read_text().splitlines()]
-            qe = max(1, len(evals) // 4)
             ev_q = ", ".join(
-                f"{np.mean([e['success_rate'] for e in evals[i : i + qe]]):.0%}"
-                for i in range(0, qe * 4, qe)
-                if evals[i : i + qe]
+                f"{np.mean([e['success_rate'] for e in x]):.0%}" for x in quarters_of(evals) if x
             )
             ev_good = sum(e["success_rate"] >= 0.9 for e in evals)
             lines.append(

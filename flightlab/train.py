@@ -53,6 +53,7 @@ from flightlab.td3 import (
     from_action,
     to_action,
 )
+from flightlab.td3.average import WeightAverage
 from flightlab.telemetry import NullTrainingTelemetry, TrainingTelemetry
 from flightlab.train_figures import batch_line, run_figures
 from flightlab.transitions import add_transitions
@@ -117,6 +118,9 @@ class Trainer:
         #: Success rate of go-to-goal through the arm's current chain from the evaluation starts
         #: (:meth:`goto_through_chain`); None before the first check.
         self.goto_rate: float | None = None
+        #: The slow average of the actor's weights (``training.deliver: average``), from the
+        #: first gradient update on; None before it and with the other settings.
+        self.average: WeightAverage | None = None
         #: The metrics of the last gradient update (for the progress line).
         self.last_metrics: dict[str, float] = {}
         #: The episodes the checkpoint held when :meth:`run` resumed it (None: not resumed).
@@ -411,17 +415,27 @@ class Trainer:
     def _updates(self, n: int) -> dict[str, float]:
         """``n`` TD3 updates on mini-batches from the replay; the last one's metrics."""
         metrics: dict[str, float] = {}
+        averaging = self.tcfg.deliver == "average"
+        if averaging and self.average is None and n > 0:
+            self.average = WeightAverage(self.agent.actor, self.tcfg.average_updates)
         for _ in range(n):
             metrics = self.agent.update(
                 self.buffer.sample(
                     self.cfg.batch_size, self.rng, self.cfg.learn_from, bc_weights(self.cfg)
                 )
             )
+            if averaging:
+                self.average.update(self.agent.actor)
         return metrics
 
     def _delivered_module(self) -> torch.nn.Module:
-        """The actor the run evaluates and delivers (``training.deliver``)."""
-        return self.agent.actor_target if self.tcfg.deliver == "target" else self.agent.actor
+        """The actor the run evaluates and delivers (``training.deliver``; ``average`` is the
+        actor itself until the first update)."""
+        if self.tcfg.deliver == "target":
+            return self.agent.actor_target
+        if self.tcfg.deliver == "average" and self.average is not None:
+            return self.average.module
+        return self.agent.actor
 
     def _delivered_inference(self) -> InferenceActor:
         return InferenceActor.from_actor(self._delivered_module())
@@ -512,8 +526,8 @@ class Trainer:
             delivered.load_state_dict(self.best_actor)
             best_evals = self.fly_episodes(n_eval, chain, False, record=False)
             delivered.load_state_dict(current)
-        online = None  # the latest weights, beside the delivered target actor
-        if self.tcfg.deliver == "target":
+        online = None  # the latest weights, beside the delivered target or average actor
+        if self.tcfg.deliver != "actor":
             current = self._delivered_weights()
             delivered.load_state_dict(self.agent.actor.state_dict())
             online = self.fly_episodes(n_eval, chain, False, record=False)
@@ -538,7 +552,8 @@ class Trainer:
             # else of the best batch it flew.
             "best_batch_score": list(self.best_score),
             # What the run judges itself by (final_success_rate): training.deliver; with
-            # "target", the online actor's latest weights on the same starts beside it.
+            # "target" or "average", the online actor's latest weights on the same starts
+            # beside it.
             "delivered_actor": self.tcfg.deliver,
             "online_actor_success_rate": None
             if online is None

@@ -19,12 +19,13 @@ import torch
 
 from flightlab.errors import ConfigError, DataError
 from flightlab.learned_policy import CHECKPOINT_VERSION, load_training_checkpoint, torch_save_atomic
+from flightlab.td3.average import WeightAverage
 
 if TYPE_CHECKING:
     import numpy as np
 
     from flightlab.mission import Mission
-    from flightlab.settings.learning import TD3Config
+    from flightlab.settings.learning import TD3Config, Training
     from flightlab.td3 import TD3, ReplayBuffer
     from safety.learned_aggregate import RuntimeWindow
 
@@ -37,6 +38,7 @@ class Trainer(Protocol):
     seed: int
     out_dir: Path
     cfg: TD3Config
+    tcfg: Training
     n_obs: int
     n_act: int
     agent: TD3
@@ -54,6 +56,7 @@ class Trainer(Protocol):
     demo_transitions: int
     best_actor: dict | None
     best_score: tuple[float, float]
+    average: WeightAverage | None
     goto_rate: float | None
 
 
@@ -80,6 +83,7 @@ def save(tr: Trainer) -> None:
             "act_dim": tr.n_act,
             "demo_transitions": tr.demo_transitions,
             "best_actor": tr.best_actor,
+            "actor_average": None if tr.average is None else tr.average.state_dict(),
             "best_score": list(tr.best_score),
             "n_evals": len(tr.evals),
             "goto_rate": tr.goto_rate,
@@ -123,6 +127,9 @@ def load(tr: Trainer) -> None:
             "replay only when it is on from the start); resume with the run's own setting",
         )
     tr.best_actor = d.get("best_actor")
+    if d.get("actor_average") is not None:
+        tr.average = WeightAverage(tr.agent.actor, tr.tcfg.average_updates)
+        tr.average.load_state_dict(d["actor_average"])
     tr.goto_rate = d.get("goto_rate")
     tr.best_score = tuple(d.get("best_score", (-1.0, -float("inf"))))  # type: ignore[assignment]
     if d.get("window_states") is not None:

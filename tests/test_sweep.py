@@ -13,7 +13,7 @@ import yaml
 
 from flightlab.cli import main
 from flightlab.errors import ConfigError
-from flightlab.results import rows_of, table
+from flightlab.results import quarters_of, rows_of, table
 from flightlab.sweep import load_sweep
 from flightlab.sweep_index import SweepIndex
 from flightlab.sweep_ray import train_run
@@ -251,6 +251,14 @@ def test_the_table_groups_runs_by_mission_arm_and_variant():
     assert lines[5].startswith(
         "| connectivity | cbf+shield | 1 / 0 / 0 / 0 | 1 of 100 | 100%, 100% |"
     )
+
+
+def test_the_quarters_of_a_run_hold_every_evaluation_in_order():
+    evals = [{"i": i} for i in range(50)]
+    quarters = quarters_of(evals)
+    assert [len(q) for q in quarters] == [12, 13, 12, 13]
+    assert [e["i"] for q in quarters for e in q] == list(range(50))
+    assert [len(q) for q in quarters_of(evals[:3])] == [0, 1, 1, 1]
 
 
 def test_the_paper_script_replots_with_the_shared_table(tmp_path):

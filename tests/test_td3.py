@@ -20,6 +20,7 @@ from flightlab.td3 import (
     from_action,
     to_action,
 )
+from flightlab.td3.average import WeightAverage
 from tests.conftest import make_mission
 
 
@@ -497,3 +498,24 @@ def test_the_default_pre_tanh_penalty_keeps_a_pushed_down_actor_out_of_saturatio
     plain = v_preactivation(0.0)
     assert held.min() > -2.5  # tanh' >= 0.03 everywhere
     assert plain.min() < -5.0  # tanh' < 2e-4: saturated
+
+
+def test_the_weight_average_follows_the_actor_with_its_time_constant():
+    agent = TD3(3, 2, TD3Config(hidden=(8, 8), batch_size=8, policy_delay=1))
+    average = WeightAverage(agent.actor, horizon=4)
+    expected = [p.detach().clone() for p in agent.actor.parameters()]
+    for k in range(6):
+        agent.update(tiny_batch(seed=k))
+        average.update(agent.actor)
+        for e, p in zip(expected, agent.actor.parameters(), strict=True):
+            e += (p.detach() - e) / 4  # theta_bar <- theta_bar + (theta - theta_bar) / horizon
+    for a, e, p in zip(
+        average.module.parameters(), expected, agent.actor.parameters(), strict=True
+    ):
+        torch.testing.assert_close(a, e, rtol=1e-6, atol=1e-7)
+        assert not torch.allclose(a, p)  # an average, not the latest weights
+    assert not any(p.requires_grad for p in average.module.parameters())
+    restored = WeightAverage(agent.actor, horizon=4)
+    restored.load_state_dict(average.state_dict())
+    for a, b in zip(restored.module.parameters(), average.module.parameters(), strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)

@@ -11,6 +11,7 @@ import time
 
 import numpy as np
 import pytest
+import torch
 import yaml
 
 from flightlab.cli import main
@@ -384,6 +385,35 @@ def test_a_target_delivering_run_reports_the_online_actor_beside_it(tmp_path):
     s = Trainer(tiny_mission(), "rl", 0, tmp_path / "t").run(episodes=2).summary
     assert s["delivered_actor"] == "target"
     assert 0.0 <= s["online_actor_success_rate"] <= 1.0
+
+
+def test_an_averaging_run_evaluates_the_average_and_resumes_it_exactly(tmp_path):
+    m = tiny_mission()
+    m = m.replace(training=dataclasses.replace(m.training, deliver="average", average_updates=20))
+    full = Trainer(m, "rl", 3, tmp_path / "full")
+    s = full.run(episodes=6).summary
+    assert s["delivered_actor"] == "average" and 0.0 <= s["online_actor_success_rate"] <= 1.0
+    average = [p.detach().clone() for p in full.average.module.parameters()]
+    for other in (full.agent.actor, full.agent.actor_target):
+        assert not all(torch.equal(a, p) for a, p in zip(average, other.parameters(), strict=True))
+    # The checkpoint carries the average: a run killed after a batch resumes it exactly.
+    Trainer(m, "rl", 3, tmp_path / "part").run(episodes=6, stop_after_batches=1)
+    resumed = Trainer(m, "rl", 3, tmp_path / "part")
+    resumed.run(episodes=6, resume=True)
+    for a, b in zip(average, resumed.average.module.parameters(), strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    # Evaluations fly the average (zeroed: the zero actor's return), not the actor or target.
+    ref = Trainer(
+        m.replace(training=dataclasses.replace(m.training, deliver="actor")),
+        "rl",
+        3,
+        tmp_path / "r",
+    )
+    _zeroed(ref.agent.actor)
+    zero_return = ref._evaluate(ref._chain(), 2)["return"]
+    assert full._evaluate(full._chain(), 2)["return"] != zero_return
+    _zeroed(full.average.module)
+    assert full._evaluate(full._chain(), 2)["return"] == zero_return
 
 
 @pytest.mark.parametrize("schedule", ["batch", "step"])

@@ -200,8 +200,13 @@ class Training:
     #: The actor a run evaluates, keeps as its best and is judged by: ``target``, TD3's target
     #: actor (the Polyak average theta' <- tau theta + (1 - tau) theta' of the actor's weights,
     #: about the last 1 / (tau policy_delay) updates: steadier than the latest weights, which
-    #: one burst of updates can move) or ``actor``, the latest weights.
-    deliver: Literal["actor", "target"] = "target"
+    #: one burst of updates can move); ``average``, a slower average of the actor's weights over
+    #: about ``average_updates`` updates (flightlab/td3/average.py; it does not feed back into
+    #: training); or ``actor``, the latest weights.
+    deliver: Literal["actor", "target", "average"] = "target"
+    #: Time constant of ``deliver: average``, gradient updates (6,000: about one flight batch of
+    #: 20 episodes of 300 steps at ``td3.utd`` 1).
+    average_updates: int = spec(6000, lo=1)
     #: Window of training episodes over which the success rate is judged (90 % threshold).
     success_window: int = spec(20, lo=1)
     #: Start-pose noise of the training episodes, m and rad (0: always the mission's starts; the
