@@ -1,8 +1,10 @@
 """A trained actor flying in the control loop, and the reader of the training checkpoint it
 comes from.
 
-``flightlab fly MISSION --policy runs/t/checkpoint.pt`` flies the checkpoint's best-batch actor
-(where it has none, the one its run delivers: ``training.deliver``) with numpy inference and no exploration noise::
+``flightlab fly MISSION --policy runs/t/checkpoint.pt`` flies the actor its run delivers
+(``training.deliver``; the one ``summary.json``'s ``final_success_rate`` judges, not the best
+actor kept beside it, which was chosen under an earlier CBF fit) with numpy inference and no
+exploration noise::
 
     policy = LearnedPolicy.from_checkpoint(mission, "runs/t/checkpoint.pt")
     action = policy.act(obs)  # (N, 2)
@@ -64,9 +66,19 @@ def load_training_checkpoint(path: Path) -> dict:
         ) from None
 
 
+def delivered_actor(d: dict) -> dict:
+    """The weights of the actor a loaded training checkpoint's run delivers (``training.deliver``;
+    runs made before that setting delivered the latest weights; ``average`` before its first
+    update is the actor itself)."""
+    deliver = d["mission"].get("training", {}).get("deliver", "actor")
+    if deliver == "average" and d.get("actor_average") is not None:
+        return d["actor_average"]
+    return d["td3"]["actor_target" if deliver == "target" else "actor"]
+
+
 class LearnedPolicy:
     """A trained actor flying in the control loop (numpy inference, no exploration noise): the
-    checkpoint's best-batch actor when it has one, else the one its run delivers."""
+    one its run delivers (``training.deliver``)."""
 
     def __init__(self, mission: Mission, actor: Any) -> None:
         self.mission = mission
@@ -82,13 +94,7 @@ class LearnedPolicy:
         try:
             n_obs, n_act = int(d["obs_dim"]), int(d["act_dim"])
             actor = Actor(n_obs, n_act, tuple(d["mission"]["td3"]["hidden"]))
-            # The best actor kept, else the one the run delivers (training.deliver; runs made
-            # before that setting delivered the latest weights).
-            deliver = d["mission"].get("training", {}).get("deliver", "actor")
-            latest = d["td3"]["actor_target" if deliver == "target" else "actor"]
-            if deliver == "average" and d.get("actor_average") is not None:
-                latest = d["actor_average"]
-            actor.load_state_dict(d.get("best_actor") or latest)
+            actor.load_state_dict(delivered_actor(d))
         except (KeyError, RuntimeError, ValueError, TypeError, EOFError) as err:
             raise DataError(
                 f"{p}: not a flightlab training checkpoint ({type(err).__name__})"

@@ -16,7 +16,9 @@ import yaml
 
 from flightlab.cli import main
 from flightlab.errors import ConfigError
+from flightlab.learned_policy import LearnedPolicy
 from flightlab.mission import mission_from_data
+from flightlab.td3 import Actor, InferenceActor
 from flightlab.train import Trainer
 from safety.chain import build_chain, select_chain
 from tests.conftest import ROOT, make_mission, mission_data, ring_data
@@ -385,6 +387,20 @@ def test_a_target_delivering_run_reports_the_online_actor_beside_it(tmp_path):
     s = Trainer(tiny_mission(), "rl", 0, tmp_path / "t").run(episodes=2).summary
     assert s["delivered_actor"] == "target"
     assert 0.0 <= s["online_actor_success_rate"] <= 1.0
+
+
+@pytest.mark.parametrize("deliver", ["target", "average", "actor"])
+def test_fly_policy_flies_the_delivered_actor_not_the_best_kept(tmp_path, deliver):
+    m = tiny_mission()
+    m = m.replace(training=dataclasses.replace(m.training, deliver=deliver, average_updates=20))
+    t = Trainer(m, "rl", 0, tmp_path / "t")
+    t.run(episodes=8)
+    obs = np.random.default_rng(0).normal(size=(16, t.n_obs))
+    flown = LearnedPolicy.from_checkpoint(m, str(tmp_path / "t" / "checkpoint.pt")).actor(obs)
+    np.testing.assert_allclose(flown, t._delivered_inference()(obs), rtol=0, atol=1e-6)
+    best = Actor(t.n_obs, t.n_act, m.td3.hidden)
+    best.load_state_dict(t.best_actor)
+    assert not np.allclose(flown, InferenceActor.from_actor(best)(obs), atol=1e-4)
 
 
 def test_an_averaging_run_evaluates_the_average_and_resumes_it_exactly(tmp_path):
