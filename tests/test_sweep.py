@@ -101,7 +101,7 @@ def test_a_sweep_is_the_product_of_each_groups_lists(tmp_path):
         for seed in (3, 4)
     )
     assert {r.episodes for r in more.runs} == {1000}
-    # The same filtered arms, seeds 0-4, and obstacles' seed 0, delivering the averaged actor.
+    # The same filtered arms, seeds 0-4, and obstacles' seeds 0-2, delivering the averaged actor.
     average = load_sweep(ROOT / "sweeps" / "deliver-average.yaml")
     assert sorted((r.mission, r.arm, r.seed) for r in average.runs) == sorted(
         [
@@ -111,8 +111,12 @@ def test_a_sweep_is_the_product_of_each_groups_lists(tmp_path):
                 for a in ("cbf", "cbf+shield")
                 for seed in range(5)
             ),
-            ("obstacles", "cbf", 0),
-            ("obstacles", "cbf+shield", 0),
+            *(
+                (m, a, seed)
+                for m in ("obstacles",)
+                for a in ("cbf", "cbf+shield")
+                for seed in range(3)
+            ),
         ]
     )
     assert {r.load_mission().training.deliver for r in average.runs} == {"average"}
