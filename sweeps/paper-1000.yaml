@@ -6,6 +6,8 @@ description: >-
   The paper's three experiments at 1,000 episodes a run: collision and connectivity with the
   learned CBF (cbf), with the learned CBF and the shield (cbf+shield) and with neither (rl);
   obstacles with cbf+shield and cbf; seeds 0-2.
+overrides:
+  training.deliver: target   # the table of docs/results.md was made with it
 groups:
   - missions: [../missions/collision.yaml, ../missions/connectivity.yaml]
     arms: [cbf, cbf+shield]

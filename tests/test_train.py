@@ -383,9 +383,9 @@ def test_evaluations_fly_the_delivered_actor(tmp_path, deliver):
     assert returns[other] != zero_return
 
 
-def test_a_target_delivering_run_reports_the_online_actor_beside_it(tmp_path):
+def test_a_run_reports_the_online_actor_beside_the_average_it_delivers(tmp_path):
     s = Trainer(tiny_mission(), "rl", 0, tmp_path / "t").run(episodes=2).summary
-    assert s["delivered_actor"] == "target"
+    assert s["delivered_actor"] == "average"  # the default
     assert 0.0 <= s["online_actor_success_rate"] <= 1.0
 
 

@@ -197,13 +197,14 @@ class Training:
     #: Batches between refits of the learned CBF with P_RL (0: never refit). There is no refit
     #: after a run's last batch: the final evaluation flies the chain the actor trained with.
     refit_every: int = spec(5, lo=0)
-    #: The actor a run evaluates, keeps as its best and is judged by: ``target``, TD3's target
-    #: actor (the Polyak average theta' <- tau theta + (1 - tau) theta' of the actor's weights,
-    #: about the last 1 / (tau policy_delay) updates: steadier than the latest weights, which
-    #: one burst of updates can move); ``average``, a slower average of the actor's weights over
+    #: The actor a run evaluates, keeps as its best and is judged by (and ``flightlab fly
+    #: --policy`` flies): ``average`` (the default), a slow average of the actor's weights over
     #: about ``average_updates`` updates (flightlab/td3/average.py; it does not feed back into
-    #: training); or ``actor``, the latest weights.
-    deliver: Literal["actor", "target", "average"] = "target"
+    #: training); ``target``, TD3's target actor (the Polyak average theta' <- tau theta +
+    #: (1 - tau) theta' of the actor's weights over about the last 1 / (tau policy_delay)
+    #: updates, a fifteenth of a flight batch: steadier than the latest weights, which one burst
+    #: of updates can move); or ``actor``, the latest weights.
+    deliver: Literal["actor", "target", "average"] = "average"
     #: Time constant of ``deliver: average``, gradient updates (6,000: about one flight batch of
     #: 20 episodes of 300 steps at ``td3.utd`` 1).
     average_updates: int = spec(6000, lo=1)
