@@ -464,6 +464,17 @@ class Trainer:
             },
         }
 
+    def _evaluate_weights(self, weights: dict, chain: SafetyChain) -> list[dict]:
+        """The evaluation episodes of ``weights`` flown in place of the delivered actor's, which
+        are restored afterwards."""
+        delivered = self._delivered_module()
+        current = self._delivered_weights()
+        delivered.load_state_dict(weights)
+        try:
+            return self.fly_episodes(self.tcfg.eval_episodes, chain, False, record=False)
+        finally:
+            delivered.load_state_dict(current)
+
     def eval_starts(self, chain: SafetyChain, n: int) -> np.ndarray:
         """The first ``n`` evaluation starts ``(n, N, 3)`` (``training.eval_start_*`` noise): one
         seeded draw, the same for every actor evaluated and for go-to-goal."""
@@ -516,22 +527,14 @@ class Trainer:
         """Evaluate deterministically and write ``summary.json``."""
         chain = self._chain()
 
-        # Both actors fly the same evaluation starts.
-        n_eval = self.tcfg.eval_episodes
-        evals = self.fly_episodes(n_eval, chain, False, record=False)
+        # The delivered, the best and the online actor fly the same evaluation starts.
+        evals = self.fly_episodes(self.tcfg.eval_episodes, chain, False, record=False)
         best_evals = evals
-        delivered = self._delivered_module()
         if self.best_actor is not None:
-            current = self._delivered_weights()
-            delivered.load_state_dict(self.best_actor)
-            best_evals = self.fly_episodes(n_eval, chain, False, record=False)
-            delivered.load_state_dict(current)
+            best_evals = self._evaluate_weights(self.best_actor, chain)
         online = None  # the latest weights, beside the delivered target or average actor
         if self.tcfg.deliver != "actor":
-            current = self._delivered_weights()
-            delivered.load_state_dict(self.agent.actor.state_dict())
-            online = self.fly_episodes(n_eval, chain, False, record=False)
-            delivered.load_state_dict(current)
+            online = self._evaluate_weights(self.agent.actor.state_dict(), chain)
         summary = {
             "mission": self.base.name,
             "arm": self.arm,

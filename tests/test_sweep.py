@@ -111,12 +111,7 @@ def test_a_sweep_is_the_product_of_each_groups_lists(tmp_path):
                 for a in ("cbf", "cbf+shield")
                 for seed in range(5)
             ),
-            *(
-                (m, a, seed)
-                for m in ("obstacles",)
-                for a in ("cbf", "cbf+shield")
-                for seed in range(3)
-            ),
+            *(("obstacles", a, seed) for a in ("cbf", "cbf+shield") for seed in range(3)),
         ]
     )
     assert {r.load_mission().training.deliver for r in average.runs} == {"average"}

@@ -355,6 +355,16 @@ def _zeroed(module):
         p.data.zero_()  # in place: the flat buffers of the fast learner stay shared
 
 
+def _zero_actor_return(m, seed, out):
+    """The mean evaluation return of an actor whose weights are all zero (it proposes the middle
+    of the action box), from the evaluation starts of ``seed``."""
+    ref = Trainer(
+        m.replace(training=dataclasses.replace(m.training, deliver="actor")), "rl", seed, out
+    )
+    _zeroed(ref.agent.actor)
+    return ref._evaluate(ref._chain(), 2)["return"]
+
+
 @pytest.mark.parametrize("deliver", ["target", "actor"])
 def test_evaluations_fly_the_delivered_actor(tmp_path, deliver):
     # An actor whose weights are all zero proposes the middle of the action box; the untrained
@@ -369,14 +379,7 @@ def test_evaluations_fly_the_delivered_actor(tmp_path, deliver):
         if zeroed == {"target": "actor_target", "actor": "actor"}[deliver]:
             kept = t.best_actor
             assert all(float(v.abs().max()) == 0.0 for v in kept.values())
-    ref = Trainer(
-        m.replace(training=dataclasses.replace(m.training, deliver="actor")),
-        "rl",
-        0,
-        tmp_path / "ref",
-    )
-    _zeroed(ref.agent.actor)
-    zero_return = ref._evaluate(ref._chain(), 2)["return"]
+    zero_return = _zero_actor_return(m, 0, tmp_path / "ref")
     flown = {"target": "actor_target", "actor": "actor"}[deliver]
     other = {"actor_target": "actor", "actor": "actor_target"}[flown]
     assert returns[flown] == zero_return
@@ -419,14 +422,7 @@ def test_an_averaging_run_evaluates_the_average_and_resumes_it_exactly(tmp_path)
     for a, b in zip(average, resumed.average.module.parameters(), strict=True):
         torch.testing.assert_close(a, b, rtol=0, atol=0)
     # Evaluations fly the average (zeroed: the zero actor's return), not the actor or target.
-    ref = Trainer(
-        m.replace(training=dataclasses.replace(m.training, deliver="actor")),
-        "rl",
-        3,
-        tmp_path / "r",
-    )
-    _zeroed(ref.agent.actor)
-    zero_return = ref._evaluate(ref._chain(), 2)["return"]
+    zero_return = _zero_actor_return(m, 3, tmp_path / "r")
     assert full._evaluate(full._chain(), 2)["return"] != zero_return
     _zeroed(full.average.module)
     assert full._evaluate(full._chain(), 2)["return"] == zero_return
