@@ -8,7 +8,8 @@ is done before timing and reported apart).
 The roofline beside them: the multiply-adds one update needs (:func:`update_macs`, the
 arithmetic every TD3 implementation must do) at the rate this core multiplies (batch, h) by (h, h)
 float32 matrices, measured in the same rounds: no implementation of the same float32 arithmetic
-exceeds it.
+exceeds it. It is given twice: with the operands in the core's cache (the same pair each time), and
+with operands from L3 (32 pairs in turn), which is where an update finds most of its own.
 
 Run: ``python bench/bench_td3.py`` (needs ``pip install stable-baselines3``; both on one thread).
 """
@@ -56,15 +57,20 @@ def update_macs(n_obs: int, n_act: int, hidden: tuple[int, ...], batch: int, del
     return critic_step + actor_step / delay
 
 
-def gemm(batch: int, width: int):
-    """One round -> float32 FLOP/s of (batch, width) @ (width, width) on this thread."""
-    a, b = torch.randn(batch, width), torch.randn(width, width)
-    reps = max(1, int(4e8 / (2 * batch * width * width)))
+def gemm(batch: int, width: int, pairs: int = 1):
+    """One round -> float32 FLOP/s of (batch, width) @ (width, width) on this thread.
+
+    ``pairs`` = 1 multiplies the same operands each time, which stay in the core's cache;
+    ``pairs`` = 32 cycles through 32 pairs (16 MiB at (256, 256): more than L2, less than L3),
+    as an update does, whose operands were last touched a few layers earlier."""
+    a = [torch.randn(batch, width) for _ in range(pairs)]
+    b = [torch.randn(width, width) for _ in range(pairs)]
+    reps = max(pairs, int(4e8 / (2 * batch * width * width)))
 
     def round_() -> float:
         t = time.perf_counter()
-        for _ in range(reps):
-            torch.mm(a, b)
+        for i in range(reps):
+            torch.mm(a[i % pairs], b[(7 * i) % pairs])
         return reps * 2 * batch * width * width / (time.perf_counter() - t)
 
     return round_
@@ -159,13 +165,17 @@ def main() -> None:
         # Short rounds alternated between the three, medians reported: the machine's speed
         # drifts by 10-20 % over seconds, which a single long run per learner would mistake for
         # a difference between them.
-        gemm_round = gemm(cfg.batch_size, max(hidden))
+        hot_round = gemm(cfg.batch_size, max(hidden))
+        cold_round = gemm(cfg.batch_size, max(hidden), pairs=32)
         rounds = [
-            (base_round(), eager_round(), compiled_round(), gemm_round()) for _ in range(ROUNDS)
+            (base_round(), eager_round(), compiled_round(), hot_round(), cold_round())
+            for _ in range(ROUNDS)
         ]
-        base, eager, comp, flops = (float(np.median([r[k] for r in rounds])) for k in range(4))
+        base, eager, comp, flops, cold = (
+            float(np.median([r[k] for r in rounds])) for k in range(5)
+        )
         macs = update_macs(n_obs, n_act, hidden, cfg.batch_size, cfg.policy_delay)
-        bound = flops / (2 * macs)
+        bound, cold_bound = flops / (2 * macs), cold / (2 * macs)
         print(
             f"[td3] hidden {hidden}, batch {cfg.batch_size}, obs {n_obs}, act {n_act}: "
             f"stable-baselines3 {base:,.0f} updates/s (1.00x), flightlab {eager:,.0f} updates/s "
@@ -178,7 +188,9 @@ def main() -> None:
             f"{flops / 1e9:.1f} GFLOP/s this thread multiplies ({cfg.batch_size}, {max(hidden)}) "
             f"by ({max(hidden)}, {max(hidden)}): at most {bound:,.0f} updates/s "
             f"({bound / base:.2f}x stable-baselines3; flightlab td3.compile at "
-            f"{comp / bound:.0%} of it)"
+            f"{comp / bound:.0%} of it); with operands from L3 ({cold / 1e9:.1f} GFLOP/s) "
+            f"at most {cold_bound:,.0f} updates/s ({cold_bound / base:.2f}x; td3.compile at "
+            f"{comp / cold_bound:.0%})"
         )
 
 

@@ -115,6 +115,13 @@ def test_a_sweep_is_the_product_of_each_groups_lists(tmp_path):
         ]
     )
     assert {r.load_mission().training.deliver for r in average.runs} == {"average"}
+    # Plain TD3 beside them, seeds 0-2, delivering the averaged actor too.
+    rl = load_sweep(ROOT / "sweeps" / "deliver-average-rl.yaml")
+    assert sorted((r.mission, r.arm, r.seed) for r in rl.runs) == sorted(
+        (m, "rl", seed) for m in ("collision", "connectivity") for seed in range(3)
+    )
+    assert {r.load_mission().training.deliver for r in rl.runs} == {"average"}
+    assert {r.episodes for r in rl.runs} == {1000}
 
 
 @pytest.mark.parametrize(
