@@ -176,16 +176,17 @@ def test_a_killed_sweep_resumes_without_running_a_finished_run_again(tmp_path):
         )
         # Kill the driver, and every Ray process of its session, once the index records a
         # finished run and the long run has checkpointed a batch or more.
-        deadline = time.monotonic() + 180
-        while time.monotonic() < deadline and driver.poll() is None:
+        deadline, ready = time.monotonic() + 180, False
+        while not ready and time.monotonic() < deadline and driver.poll() is None:
             try:
                 done = [n for n, r in runs_of(out).items() if r["state"] == "done"]
             except (OSError, ValueError):
                 done = []
-            if done and (out / long_run / "checkpoint.pt").is_file():
-                break
-            time.sleep(0.2)
+            ready = bool(done) and (out / long_run / "checkpoint.pt").is_file()
+            if not ready:
+                time.sleep(0.2)
         assert driver.poll() is None, driver.stderr.read().decode()
+        assert ready, "in 180 s no run finished beside a checkpoint of the long run"
         session = processes_under(temp_dir)  # while the driver lives: its Ray and workers
         kill_all([driver.pid, *session])
         driver.wait(timeout=10)
