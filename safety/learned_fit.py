@@ -173,14 +173,16 @@ def hinge_terms(
 ) -> dict[str, torch.Tensor]:
     """The hinge terms T_s, T_u, T_e (means) and the regulariser |theta|^2."""
     f32 = torch.float32
-    zs = torch.as_tensor(sets.z_exp[sets.safe_mask], dtype=f32)
+    safe = torch.as_tensor(sets.safe_mask, dtype=torch.bool)
     zl = torch.as_tensor(sets.z_layer, dtype=f32)
     ze = torch.as_tensor(sets.z_exp, dtype=f32).requires_grad_(True)
     zdot = torch.as_tensor(sets.zdot_exp, dtype=f32)
     zero = torch.zeros(())
-    t_s = torch.relu(cfg.gamma_safe - net(zs)).mean() if len(zs) else zero
-    t_u = torch.relu(cfg.gamma_unsafe + net(zl)).mean() if len(zl) else zero
     h_e = net(ze)
+    # X_bar_safe is a subset of the expert features: h there is h_e's, one forward pass for both
+    # (on a refit it is most or all of them).
+    t_s = torch.relu(cfg.gamma_safe - h_e[safe]).mean() if bool(safe.any()) else zero
+    t_u = torch.relu(cfg.gamma_unsafe + net(zl)).mean() if len(zl) else zero
     (grad,) = torch.autograd.grad(h_e.sum(), ze, create_graph=True)
     hdot = (grad * zdot).sum(-1)
     t_e = torch.relu(cfg.gamma_exp - (hdot + alpha(h_e))).mean()

@@ -34,6 +34,7 @@ from safety.learned_fit import (
     fit_barrier,
     hinge_terms,
     sample_layer,
+    total_loss,
 )
 from tests.conftest import ROOT, make_mission, mission_data
 
@@ -341,3 +342,42 @@ def test_the_barrier_networks_tanh_is_numpys():
     x = np.concatenate([np.linspace(-40.0, 40.0, 10001), [0.0, -0.0, 1e-300, -1e-12]])
     np.testing.assert_allclose(_tanh(x), np.tanh(x), rtol=0, atol=4e-16)
     assert np.signbit(_tanh(np.array([-0.0])))[0]
+
+
+def test_the_losss_gradient_is_that_of_each_term_on_its_own_points():
+    # T_s reuses h at the expert features; its gradient must be that of h evaluated at
+    # X_bar_safe on its own (the loss as the paper writes it), with part of P_exp not in it.
+    cfg = dataclasses.replace(CFG, gamma_safe=0.5, gamma_unsafe=0.2, gamma_exp=1.0)
+    rng = np.random.default_rng(3)
+    z_exp, zdot = rng.normal(size=(40, 2)), rng.normal(size=(40, 2))
+    mask = rng.uniform(size=40) < 0.6
+    sets = Sets(z_exp, zdot, rng.normal(size=(15, 2)), mask, 0)
+    with torch.random.fork_rng():
+        torch.manual_seed(0)
+        net = BarrierNet(2, (8, 8), 1.5)
+
+    def alpha(h):
+        return 2.0 * h
+
+    loss = total_loss(hinge_terms(net, sets, cfg, alpha), cfg)
+    got = torch.autograd.grad(loss, list(net.parameters()))
+
+    f32 = torch.float32
+    zs = torch.as_tensor(z_exp[mask], dtype=f32)
+    ze = torch.as_tensor(z_exp, dtype=f32).requires_grad_(True)
+    h_e = net(ze)
+    (g,) = torch.autograd.grad(h_e.sum(), ze, create_graph=True)
+    hdot = (g * torch.as_tensor(zdot, dtype=f32)).sum(-1)
+    want_loss = (
+        cfg.lambda_theta * sum((p**2).sum() for p in net.parameters())
+        + cfg.lambda_s * torch.relu(cfg.gamma_safe - net(zs)).mean()
+        + cfg.lambda_u
+        * torch.relu(cfg.gamma_unsafe + net(torch.as_tensor(sets.z_layer, dtype=f32))).mean()
+        + cfg.lambda_e * torch.relu(cfg.gamma_exp - (hdot + alpha(h_e))).mean()
+    )
+    want = torch.autograd.grad(want_loss, list(net.parameters()))
+    assert float(loss) == pytest.approx(float(want_loss), rel=1e-6)
+    assert 0 < mask.sum() < len(mask)
+    for a, b in zip(got, want, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-7)
+    assert any(float(a.abs().max()) > 0 for a in got)
