@@ -1,5 +1,7 @@
-"""Benchmark: learned-CBF fit time against the number of demonstration pairs, and the per-tick
-cost of the CBF-QP filter with the learned h (baseline: the analytic barriers, same run).
+"""Benchmark: learned-CBF fit time against the number of demonstration pairs; one epoch's gradient
+at a refit's size, :class:`safety.learned_fit.FitChunks` (what the fit uses) against autograd
+through ``hinge_terms`` (the reference), alternated in this run; and the per-tick cost of the
+CBF-QP filter with the learned h (baseline: the analytic barriers, same run).
 
 Run: ``python bench/bench_learned_cbf.py``.
 """
@@ -13,6 +15,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from drivers.sim import SimPlant
 from flightlab import cbf
@@ -23,6 +26,7 @@ from flightlab.policies import make_policy
 from safety.barriers import LookaheadBarriers
 from safety.cbf import CbfQpFilter
 from safety.learned import LearnedBarriers
+from safety.learned_fit import BarrierNet, FitChunks, build_sets, hinge_terms, total_loss
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -45,6 +49,35 @@ def tick_times(mission, barrier, ticks=1500):
             plant.command(res.action)
             obs = plant.observe()
     return np.array(out)
+
+
+def epoch_times(mission, z, zdot, rounds=5, epochs=10):
+    """ms per epoch of the loss's gradient on the expert pairs ``z``, ``zdot``: autograd through
+    ``hinge_terms`` over the whole sets, and ``FitChunks``; medians of alternated rounds."""
+    cfg = mission.learned_cbf
+    sets = build_sets(z, zdot, cfg, np.random.default_rng(0))
+    net = BarrierNet(2, cfg.hidden, cfg.feature_scale)
+    chunks = FitChunks(sets)
+
+    def alpha(h):
+        return 2.0 * h
+
+    def reference():
+        net.zero_grad()
+        total_loss(hinge_terms(net, sets, cfg, alpha), cfg).backward()
+
+    def written_out():
+        chunks.backward(net, cfg, alpha)
+
+    times = {reference: [], written_out: []}
+    for _ in range(rounds):
+        for f, out in times.items():
+            t0 = time.perf_counter()
+            for _ in range(epochs):
+                f()
+            out.append((time.perf_counter() - t0) / epochs * 1e3)
+    ref, new = (np.array(v) for v in times.values())
+    return sets, float(np.median(ref)), float(np.median(new)), float(np.median(ref / new))
 
 
 def main() -> None:
@@ -78,6 +111,20 @@ def main() -> None:
                 f"({base.learned_cbf.epochs} epochs), with report {wall:5.1f} s"
             )
             model = res.fit.model_numpy()
+        # A refit's size (about 20,000 expert features on obstacles after 2,000 episodes): the
+        # 40 episodes' pairs four times over, each copy moved by up to 1 mm.
+        torch.set_num_threads(1)
+        rng = np.random.default_rng(1)
+        z = np.concatenate(
+            [res.dem.z + rng.uniform(-1e-3, 1e-3, res.dem.z.shape) for _ in range(4)]
+        )
+        zdot = np.tile(res.dem.zdot, (4, 1))
+        sets, ref, new, ratio = epoch_times(base, z, zdot)
+        print(
+            f"[epoch] {len(sets.z_exp):,} expert features, {len(sets.z_layer):,} layer samples, "
+            f"1 thread: autograd through hinge_terms {ref:.1f} ms (1.00x), FitChunks {new:.1f} ms "
+            f"({ratio:.2f}x); medians of 5 alternated rounds of 10 epochs"
+        )
     for m in (load_mission(ROOT / "missions/connectivity.yaml"), ring8()):
         analytic = tick_times(m, LookaheadBarriers(m.zone, 0.05))
         learned = tick_times(m, LearnedBarriers(m.zone, model, 0.05))

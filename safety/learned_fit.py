@@ -20,6 +20,11 @@ where ``zdot = dz/dx (f(x) + g(x) u)`` with f, g from :mod:`flightlab.dynamics`.
 the paper's sums keep the lambdas independent of the data's size (a rescaling of the lambdas).
 Whether the fit meets the paper's sufficient conditions is ``safety/learned_report.py``.
 
+**Gradient.** :func:`hinge_terms` is the loss by autograd (dh/dz by a backward pass, then a
+second backward through it): the reference. The fit itself takes the gradient from
+:class:`FitChunks`, written out: dh/dz . zdot in forward mode beside h, one backward pass by
+hand, in chunks that stay in cache (tested equal to the reference's gradient).
+
 Example::
 
     data = expert_pairs(demos.states, demos.actions, cfg.lookahead_m)
@@ -168,26 +173,42 @@ def build_sets(
 # -- the loss ------------------------------------------------------------------------------------
 
 
+def hinge_values(
+    h_e: torch.Tensor,
+    hdot: torch.Tensor,
+    h_l: torch.Tensor,
+    safe: torch.Tensor,
+    cfg: LearnedCbf,
+    alpha: Callable[[torch.Tensor], torch.Tensor],
+) -> dict[str, torch.Tensor]:
+    """T_s, T_u, T_e (means) from h at the expert features ``h_e`` with its rate ``hdot`` =
+    dh/dz . zdot there, and h at the layer samples ``h_l``; ``safe`` marks X_bar_safe in the
+    expert features (a subset of them: h there is ``h_e``'s)."""
+    zero = torch.zeros(())
+    return {
+        "T_s": torch.relu(cfg.gamma_safe - h_e[safe]).mean() if bool(safe.any()) else zero,
+        "T_u": torch.relu(cfg.gamma_unsafe + h_l).mean() if len(h_l) else zero,
+        "T_e": torch.relu(cfg.gamma_exp - (hdot + alpha(h_e))).mean() if len(h_e) else zero,
+    }
+
+
 def hinge_terms(
     net: BarrierNet, sets: Sets, cfg: LearnedCbf, alpha: Callable[[torch.Tensor], torch.Tensor]
 ) -> dict[str, torch.Tensor]:
-    """The hinge terms T_s, T_u, T_e (means) and the regulariser |theta|^2."""
+    """The hinge terms T_s, T_u, T_e (means) and the regulariser |theta|^2, differentiable in
+    the network's parameters by autograd (the reference for :class:`FitChunks`)."""
     f32 = torch.float32
     safe = torch.as_tensor(sets.safe_mask, dtype=torch.bool)
     zl = torch.as_tensor(sets.z_layer, dtype=f32)
-    ze = torch.as_tensor(sets.z_exp, dtype=f32).requires_grad_(True)
+    # a fresh leaf on every call (sets may hold tensors)
+    ze = torch.as_tensor(sets.z_exp, dtype=f32).detach().requires_grad_(True)
     zdot = torch.as_tensor(sets.zdot_exp, dtype=f32)
-    zero = torch.zeros(())
     h_e = net(ze)
-    # X_bar_safe is a subset of the expert features: h there is h_e's, one forward pass for both
-    # (on a refit it is most or all of them).
-    t_s = torch.relu(cfg.gamma_safe - h_e[safe]).mean() if bool(safe.any()) else zero
-    t_u = torch.relu(cfg.gamma_unsafe + net(zl)).mean() if len(zl) else zero
     (grad,) = torch.autograd.grad(h_e.sum(), ze, create_graph=True)
     hdot = (grad * zdot).sum(-1)
-    t_e = torch.relu(cfg.gamma_exp - (hdot + alpha(h_e))).mean()
+    h_l = net(zl) if len(zl) else torch.zeros(0)
     reg = sum((p**2).sum() for p in net.parameters())
-    return {"T_s": t_s, "T_u": t_u, "T_e": t_e, "theta2": reg}
+    return hinge_values(h_e, hdot, h_l, safe, cfg, alpha) | {"theta2": reg}
 
 
 def total_loss(terms: dict[str, torch.Tensor], cfg: LearnedCbf) -> torch.Tensor:
@@ -198,6 +219,193 @@ def total_loss(terms: dict[str, torch.Tensor], cfg: LearnedCbf) -> torch.Tensor:
         + cfg.lambda_u * terms["T_u"]
         + cfg.lambda_e * terms["T_e"]
     )
+
+
+# -- the loss's gradient, written out --------------------------------------------------------------
+
+
+def _mlp_forward(
+    ws: list[torch.Tensor], bs: list[torch.Tensor], x: torch.Tensor, xd: torch.Tensor | None
+) -> tuple[torch.Tensor, torch.Tensor | None, list[tuple]]:
+    """The tanh MLP's output ``(R,)`` at rows ``x`` ``(R, d)`` and, with tangents ``xd``, its
+    directional derivative along them (forward mode), with what :func:`_mlp_backward` needs."""
+    cache: list[tuple] = []
+    for w, b in zip(ws[:-1], bs[:-1], strict=True):
+        t = _tanh_(torch.addmm(b, x, w.t()))
+        ad = None if xd is None else xd @ w.t()
+        cache.append((x, xd, t, ad))
+        x, xd = t, None if xd is None else _tanh_backward(ad, t)
+    cache.append((x, xd))
+    out = torch.addmm(bs[-1], x, ws[-1].t())[:, 0]
+    outd = None if xd is None else (xd @ ws[-1].t())[:, 0]
+    return out, outd, cache
+
+
+def _mlp_backward(
+    ws: list[torch.Tensor],
+    cache: list[tuple],
+    g: torch.Tensor,
+    gd: torch.Tensor | None,
+    dws: list[torch.Tensor],
+    dbs: list[torch.Tensor],
+) -> None:
+    """Add to ``dws``, ``dbs`` the gradient of ``g . out + gd . outd`` (:func:`_mlp_forward`):
+    for a layer ``t = tanh(a)`` with tangent ``td = (1 - t^2) ad``, the adjoints are
+    ``delta_ad = (1 - t^2) delta_td`` and ``delta_a = (1 - t^2) (delta_t - 2 t ad delta_td)``."""
+    x, xd = cache[-1]
+    g, gd = g[:, None], None if gd is None else gd[:, None]
+    dws[-1].addmm_(g.t(), x)
+    dbs[-1].add_(g.sum(0))
+    dt = g @ ws[-1]
+    dtd = None
+    if gd is not None:
+        dws[-1].addmm_(gd.t(), xd)
+        dtd = gd @ ws[-1]
+    for k in range(len(ws) - 2, -1, -1):
+        x, xd, t, ad = cache[k]
+        if dtd is None:
+            da, dad = _tanh_backward(dt, t), None
+        else:
+            da = _tanh_backward(torch.addcmul(dt, t * ad, dtd, value=-2.0), t)
+            dad = _tanh_backward(dtd, t)
+        dws[k].addmm_(da.t(), x)
+        dbs[k].add_(da.sum(0))
+        if dad is not None:
+            dws[k].addmm_(dad.t(), xd)
+        if k:
+            dt = da @ ws[k]
+            dtd = None if dad is None else dad @ ws[k]
+
+
+def _tanh_(a: torch.Tensor) -> torch.Tensor:
+    """tanh(a) as 2 sigmoid(2 a) - 1, in place: torch's float32 sigmoid takes about a third of
+    the time of its tanh on this core, where tanh was a quarter of an epoch (within 2e-7 of
+    torch.tanh)."""
+    return a.mul_(2.0).sigmoid_().mul_(2.0).sub_(1.0)
+
+
+#: ``_tanh_backward(v, t) = (1 - t^2) v``: tanh's derivative at ``t = tanh(a)`` times ``v``, in
+#: one pass over the rows.
+_tanh_backward = torch.ops.aten.tanh_backward
+
+
+def _branches(net: BarrierNet, z: torch.Tensor) -> torch.Tensor:
+    """The MLP's input rows for ``z``: ``s z`` and, for a symmetric net, ``-s z`` below them."""
+    s = z * net.scale
+    return torch.cat([s, -s]) if net.symmetric else s
+
+
+def _barrier_forward(
+    net: BarrierNet, z: torch.Tensor, zdot: torch.Tensor | None
+) -> tuple[torch.Tensor, torch.Tensor | None, list[tuple]]:
+    """h ``(M,)`` at ``z`` and, with ``zdot``, dh/dz . zdot (the forward mode of
+    :meth:`BarrierNet.forward`), with the cache for :func:`_barrier_backward`."""
+    ws, bs = _params(net)
+    xd = None if zdot is None else _branches(net, zdot)
+    out, outd, cache = _mlp_forward(ws, bs, _branches(net, z), xd)
+    if not net.symmetric:
+        return out, outd, cache
+    n = len(z)
+    h = 0.5 * (out[:n] + out[n:])
+    return h, None if outd is None else 0.5 * (outd[:n] + outd[n:]), cache
+
+
+def _barrier_backward(
+    net: BarrierNet,
+    cache: list[tuple],
+    g: torch.Tensor,
+    gd: torch.Tensor | None,
+    dws: list[torch.Tensor],
+    dbs: list[torch.Tensor],
+) -> None:
+    """Add the gradient of ``g . h + gd . hdot`` (:func:`_barrier_forward`) to ``dws``, ``dbs``."""
+    if net.symmetric:
+        g = torch.cat([g, g]) * 0.5
+        gd = None if gd is None else torch.cat([gd, gd]) * 0.5
+    _mlp_backward(_params(net)[0], cache, g, gd, dws, dbs)
+
+
+def _params(net: BarrierNet) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+    lin = [m for m in net.mlp if isinstance(m, torch.nn.Linear)]
+    return [m.weight for m in lin], [m.bias for m in lin]
+
+
+#: Expert features (and as many layer samples) per chunk of :class:`FitChunks`: the
+#: intermediates of a chunk (about 1 MB each) stay in the core's cache, where those of a refit's
+#: 20,000 features do not.
+FIT_CHUNK = 4096
+
+
+class FitChunks:
+    """The loss of :func:`hinge_terms` and its gradient in the network's parameters, written out
+    (forward mode for dh/dz . zdot, then one backward pass by hand) in place of autograd's double
+    backward, over chunks of ``size`` expert features and ``size`` layer samples (float32
+    tensors, built once per fit), each weighted by its share of X_bar_safe, X_L and P_exp.
+    Tested equal to autograd's gradient of :func:`total_loss` over the whole sets."""
+
+    def __init__(self, sets: Sets, size: int = FIT_CHUNK) -> None:
+        f32 = torch.float32
+        ze = torch.as_tensor(sets.z_exp, dtype=f32)
+        zdot = torch.as_tensor(sets.zdot_exp, dtype=f32)
+        zl = torch.as_tensor(sets.z_layer, dtype=f32)
+        safe = torch.as_tensor(sets.safe_mask, dtype=torch.bool)
+        n_exp, n_layer, n_safe = len(ze), len(zl), int(safe.sum())
+        #: ``(chunk, share of T_s, share of T_u, share of T_e)`` per chunk.
+        self.parts: list[tuple[Sets, float, float, float]] = []
+        for i in range(0, max(n_exp, n_layer, 1), size):
+            part = Sets(
+                ze[i : i + size], zdot[i : i + size], zl[i : i + size], safe[i : i + size], 0
+            )
+            self.parts.append(
+                (
+                    part,
+                    int(part.safe_mask.sum()) / n_safe if n_safe else 0.0,
+                    len(part.z_layer) / n_layer if n_layer else 0.0,
+                    len(part.z_exp) / n_exp if n_exp else 0.0,
+                )
+            )
+
+    @torch.no_grad()
+    def backward(
+        self, net: BarrierNet, cfg: LearnedCbf, alpha: Callable[[torch.Tensor], torch.Tensor]
+    ) -> dict[str, torch.Tensor]:
+        """Set ``net``'s ``.grad`` to the gradient of :func:`total_loss` over the whole sets;
+        returns the whole sets' terms and ``loss``."""
+        ws, bs = _params(net)
+        dws = [torch.zeros_like(w) for w in ws]
+        dbs = [torch.zeros_like(b) for b in bs]
+        theta2 = sum((p**2).sum() for p in net.parameters())
+        total = {"T_s": 0.0, "T_u": 0.0, "T_e": 0.0}
+        for part, w_s, w_u, w_e in self.parts:
+            h_e, hdot, cache_e = _barrier_forward(net, part.z_exp, part.zdot_exp)
+            h_l, _, cache_l = _barrier_forward(net, part.z_layer, None)
+            # The hinges by autograd on the per-point values (cheap), the network by hand.
+            leaves = [v.detach().requires_grad_(True) for v in (h_e, hdot, h_l)]
+            with torch.enable_grad():
+                terms = hinge_values(*leaves, part.safe_mask, cfg, alpha)
+                head = (
+                    cfg.lambda_s * w_s * terms["T_s"]
+                    + cfg.lambda_u * w_u * terms["T_u"]
+                    + cfg.lambda_e * w_e * terms["T_e"]
+                )
+                if not head.requires_grad:  # a chunk without points
+                    continue
+                g_e, g_d, g_l = torch.autograd.grad(head, leaves, allow_unused=True)
+            for k, w in (("T_s", w_s), ("T_u", w_u), ("T_e", w_e)):
+                total[k] += w * float(terms[k])
+            if len(h_e):
+                _barrier_backward(net, cache_e, _or_zeros(g_e, h_e), _or_zeros(g_d, h_e), dws, dbs)
+            if len(h_l) and g_l is not None:
+                _barrier_backward(net, cache_l, g_l, None, dws, dbs)
+        for p, grad in zip([*ws, *bs], [*dws, *dbs], strict=True):
+            p.grad = grad.add_(p, alpha=2.0 * cfg.lambda_theta)
+        out = {k: torch.tensor(v) for k, v in total.items()} | {"theta2": theta2}
+        out["loss"] = total_loss(out, cfg)
+        return out
+
+
+def _or_zeros(g: torch.Tensor | None, like: torch.Tensor) -> torch.Tensor:
+    return torch.zeros_like(like) if g is None else g
 
 
 @dataclass
@@ -236,15 +444,14 @@ def fit_barrier(
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     history = []
     n_epochs = epochs if epochs is not None else cfg.epochs
+    chunks = FitChunks(sets)
     for epoch in range(n_epochs):
         opt.zero_grad()
-        terms = hinge_terms(net, sets, cfg, alpha)
-        loss = total_loss(terms, cfg)
-        loss.backward()
+        terms = chunks.backward(net, cfg, alpha)
         opt.step()
         if epoch % 50 == 0 or epoch == n_epochs - 1:
+            loss = terms.pop("loss")
             history.append(
-                {"epoch": epoch, "loss": float(loss.detach())}
-                | {k: float(v.detach()) for k, v in terms.items()}
+                {"epoch": epoch, "loss": float(loss)} | {k: float(v) for k, v in terms.items()}
             )
     return Fit(net, sets, history, time.perf_counter() - t0)

@@ -28,6 +28,7 @@ from safety.learned_aggregate import select_runtime_pairs
 from safety.learned_checkpoint import load_checkpoint, save_checkpoint
 from safety.learned_fit import (
     BarrierNet,
+    FitChunks,
     Sets,
     _grid_thin,
     build_sets,
@@ -381,3 +382,49 @@ def test_the_losss_gradient_is_that_of_each_term_on_its_own_points():
     for a, b in zip(got, want, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-7)
     assert any(float(a.abs().max()) > 0 for a in got)
+
+
+@pytest.mark.parametrize(
+    "n_exp, n_layer, hidden, symmetric, cubic",
+    [
+        (40, 15, (8, 8), True, False),
+        (9, 30, (8, 8), True, True),
+        (40, 15, (6, 5, 4), False, True),
+        (20, 12, (5,), True, False),
+    ],
+)
+def test_the_chunked_loss_has_the_whole_sets_loss_and_gradient(
+    n_exp, n_layer, hidden, symmetric, cubic
+):
+    # FitChunks' gradient, written out, against autograd's through hinge_terms: chunks of 7,
+    # the last ones partial, some without layer samples (or without expert features),
+    # X_bar_safe a part of P_exp; the weights must make the chunks' sum the loss.
+    cfg = dataclasses.replace(CFG, gamma_safe=0.5, gamma_unsafe=0.2, gamma_exp=1.0)
+    rng = np.random.default_rng(4)
+    mask = rng.uniform(size=n_exp) < 0.6
+    sets = Sets(
+        rng.normal(size=(n_exp, 2)),
+        rng.normal(size=(n_exp, 2)),
+        rng.normal(size=(n_layer, 2)),
+        mask,
+        0,
+    )
+    with torch.random.fork_rng():
+        torch.manual_seed(0)
+        net = BarrierNet(2, hidden, 1.5, symmetric=symmetric)
+
+    def alpha(h):
+        return 2.0 * h**3 if cubic else 2.0 * h
+
+    want_terms = hinge_terms(net, sets, cfg, alpha)
+    want_loss = total_loss(want_terms, cfg)
+    want = torch.autograd.grad(want_loss, list(net.parameters()))
+    chunks = FitChunks(sets, size=7)
+    assert len(chunks.parts) == -(-max(n_exp, n_layer) // 7)
+    got_terms = chunks.backward(net, cfg, alpha)
+    assert float(got_terms["loss"]) == pytest.approx(float(want_loss), rel=1e-6)
+    for k in ("T_s", "T_u", "T_e", "theta2"):
+        assert float(got_terms[k]) == pytest.approx(float(want_terms[k]), rel=1e-6, abs=1e-9)
+    for p, w in zip(net.parameters(), want, strict=True):
+        torch.testing.assert_close(p.grad, w, rtol=1e-5, atol=1e-7)
+    assert all(float(t) > 0 for k, t in want_terms.items() if k != "theta2")

@@ -39,8 +39,10 @@ class WeightAverage:
     @torch.no_grad()
     def update(self, source: torch.nn.Module) -> None:
         """One update's step toward ``source``'s current weights."""
-        for mine, theirs in zip(self._mine, source.parameters(), strict=True):
-            mine.lerp_(theirs, 1.0 / self.horizon)
+        theirs = list(source.parameters())
+        if len(theirs) != len(self._mine):
+            raise ValueError(f"{len(theirs)} parameters to average into {len(self._mine)}")
+        torch._foreach_lerp_(self._mine, theirs, 1.0 / self.horizon)
 
     def state_dict(self) -> dict[str, torch.Tensor]:
         return {k: v.clone() for k, v in self.module.state_dict().items()}

@@ -42,8 +42,15 @@ class Batch(NamedTuple):
 
     def discount(self, gamma: float) -> torch.Tensor:
         """gamma^k (1 - terminated): the weight of Q'(s') in the target."""
-        g = gamma if self.steps is None else gamma**self.steps
-        return g * (1.0 - self.terminated)
+        return Batch.discount_of(self.terminated, self.steps, gamma)
+
+    @staticmethod
+    def discount_of(
+        terminated: torch.Tensor, steps: torch.Tensor | None, gamma: float
+    ) -> torch.Tensor:
+        """:meth:`discount` from the fields it reads (what a compiled update traces)."""
+        g = gamma if steps is None else gamma**steps
+        return g * (1.0 - terminated)
 
 
 class ReplayBuffer:
@@ -76,6 +83,8 @@ class ReplayBuffer:
         self.full = False
         #: Rows ``[0, protected)`` are kept for good: the ring wraps around after them.
         self.protected = 0
+        #: Whether any row added spans more than one step (mini-batches then carry ``steps``).
+        self.multi_step = False
 
     def protect(self) -> None:
         """Keep every row added so far for good (the expert's demonstrations, for
@@ -104,6 +113,7 @@ class ReplayBuffer:
         k = len(obs)
         block = np.empty((k, self._rows.shape[1]), np.float32)
         steps = np.broadcast_to(np.asarray(steps, np.float32), (k,))
+        self.multi_step = self.multi_step or bool((steps != 1.0).any())
         values = (obs, next_obs, action, proposed, reward, terminated, steps)
         for name, value in zip(self._FIELDS, values):
             block[:, self._cols[name]] = np.asarray(value, np.float32).reshape(k, -1)
@@ -139,7 +149,6 @@ class ReplayBuffer:
             extra = (executed, bc[0] * changed + bc[1] * demo)
         if not extra:
             extra = (None, None)
-        steps = rows[:, c["steps"].start]
         return Batch(
             rows[:, c["obs"]],
             executed if action == "executed" else proposed,
@@ -147,7 +156,7 @@ class ReplayBuffer:
             rows[:, c["next_obs"]],
             rows[:, c["terminated"].start],
             *extra,
-            steps=None if bool((steps == 1.0).all()) else steps,
+            steps=rows[:, c["steps"].start] if self.multi_step else None,
         )
 
     def state_dict(self) -> dict:
@@ -172,6 +181,7 @@ class ReplayBuffer:
             getattr(self, key)[:n] = v.numpy() if isinstance(v, torch.Tensor) else v
         self.pos, self.full = int(d["pos"]), bool(d["full"])
         self.protected = int(d.get("protected", 0))
+        self.multi_step = bool((self.steps[:n] != 1.0).any())
         if self.full and n < self.capacity:  # a larger buffer than the saved one: not full yet
             self.pos, self.full = n, False
 

@@ -214,12 +214,13 @@ class TD3(ReferenceTD3):
         with_actor = self.n_updates % cfg.policy_delay == 0
         critic_sizes = self.critic_opt.next_step_sizes()
         bc = with_actor and batch.bc_weight is not None
-        per_critic, q1, actor_loss = self._step(
+        figures = self._step(
             batch.obs,
             batch.action,
             batch.reward,
             batch.next_obs,
-            batch.discount(cfg.gamma),
+            batch.terminated,
+            batch.steps,
             torch.randn_like(batch.action),
             critic_sizes,
             self.actor_opt.next_step_sizes() if with_actor else critic_sizes,
@@ -227,13 +228,10 @@ class TD3(ReferenceTD3):
             batch.bc_weight if bc else None,
             with_actor,
         )
-        metrics = {
-            "losses/qf1_loss": float(per_critic[0]),
-            "losses/qf2_loss": float(per_critic[1]),
-            "values/qf1": float(q1),
-        }
+        qf1_loss, qf2_loss, q1, actor_loss = figures.tolist()  # one conversion for all four
+        metrics = {"losses/qf1_loss": qf1_loss, "losses/qf2_loss": qf2_loss, "values/qf1": q1}
         if with_actor:
-            metrics["losses/actor_loss"] = float(actor_loss)
+            metrics["losses/actor_loss"] = actor_loss
         return metrics
 
     def _traced_update(
@@ -242,18 +240,23 @@ class TD3(ReferenceTD3):
         action: torch.Tensor,
         reward: torch.Tensor,
         next_obs: torch.Tensor,
-        discount: torch.Tensor,
+        terminated: torch.Tensor,
+        steps: torch.Tensor | None,
         noise: torch.Tensor,
         critic_sizes: torch.Tensor,
         actor_sizes: torch.Tensor,
         executed: torch.Tensor | None,
         bc_weight: torch.Tensor | None,
         with_actor: bool,
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    ) -> torch.Tensor:
         """One update on the flat buffers, in the eager update's order (what torch.compile
         traces): target, critic gradients, the critics' Adam step; with ``with_actor`` then the
-        actor's gradients (through the updated critic), its Adam step and the soft updates."""
+        actor's gradients (through the updated critic), its Adam step and the soft updates.
+
+        Returns ``(qf1 loss, qf2 loss, mean Q1, actor loss)`` as one tensor (the actor loss NaN
+        without ``with_actor``)."""
         cfg = self.cfg
+        discount = Batch.discount_of(terminated, steps, cfg.gamma)
         at = _split(self._actor_target_flat, self._actor_shapes)
         noise = (noise * cfg.policy_noise).clamp(-cfg.noise_clip, cfg.noise_clip)
         next_action = actor_forward_from(at[0::2], at[1::2], next_obs, fused=True) + noise
@@ -265,7 +268,9 @@ class TD3(ReferenceTD3):
         grads, per_critic, q = critic_grads_from(c[:n], c[n:], obs, action, y, fused=True)
         self.critic_opt.functional_step(torch.cat([g.reshape(-1) for g in grads]), critic_sizes)
         if not with_actor:
-            return per_critic, q[0].mean(), None
+            return torch.cat(
+                [per_critic, q[0].mean().reshape(1), per_critic.new_full((1,), math.nan)]
+            )
         a = _split(self._actor_flat, self._actor_shapes)
         bc = None if bc_weight is None else (executed, bc_weight)
         grads, actor_loss = actor_grads_from(
@@ -281,7 +286,7 @@ class TD3(ReferenceTD3):
         self.actor_opt.functional_step(torch.cat([g.reshape(-1) for g in grads]), actor_sizes)
         self._actor_target_flat.lerp_(self._actor_flat, cfg.tau)
         self._critic_target_flat.lerp_(self._critic_flat, cfg.tau)
-        return per_critic, q[0].mean(), actor_loss
+        return torch.cat([per_critic, q[0].mean().reshape(1), actor_loss.reshape(1)])
 
     @torch.no_grad()
     def critic_update(self, batch: Batch) -> dict[str, float]:
