@@ -3,11 +3,14 @@ at a refit's size, :class:`safety.learned_fit.FitChunks` (what the fit uses) aga
 through ``hinge_terms`` (the reference), alternated in this run; and the per-tick cost of the
 CBF-QP filter with the learned h (baseline: the analytic barriers, same run).
 
-Run: ``python bench/bench_learned_cbf.py``.
+Run: ``python bench/bench_learned_cbf.py`` (``--epoch-from CBF.pt``: only the epoch comparison, on
+the expert pairs, P_dem and P_RL, of a fit's checkpoint, e.g. a training run's ``cbf.pt``).
 """
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
 import platform
 import sys
 import tempfile
@@ -26,6 +29,7 @@ from flightlab.policies import make_policy
 from safety.barriers import LookaheadBarriers
 from safety.cbf import CbfQpFilter
 from safety.learned import LearnedBarriers
+from safety.learned_checkpoint import load_checkpoint
 from safety.learned_fit import BarrierNet, FitChunks, build_sets, hinge_terms, total_loss
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -80,8 +84,32 @@ def epoch_times(mission, z, zdot, rounds=5, epochs=10):
     return sets, float(np.median(ref)), float(np.median(new)), float(np.median(ref / new))
 
 
+def print_epochs(mission, z, zdot) -> None:
+    torch.set_num_threads(1)
+    sets, ref, new, ratio = epoch_times(mission, z, zdot)
+    print(
+        f"[epoch] {len(sets.z_exp):,} expert features, {len(sets.z_layer):,} layer samples, "
+        f"1 thread: autograd through hinge_terms {ref:.1f} ms (1.00x), FitChunks {new:.1f} ms "
+        f"({ratio:.2f}x); medians of 5 alternated rounds of 10 epochs"
+    )
+
+
 def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--epoch-from", help="a fit's cbf.pt: time the epochs on its expert pairs")
+    args = ap.parse_args()
     print(f"machine: {platform.machine()}, python {platform.python_version()}")
+    if args.epoch_from:
+        ck = load_checkpoint(args.epoch_from)
+        mission = load_mission(ROOT / "missions/collision.yaml")
+        cfg = dataclasses.replace(
+            mission.learned_cbf,
+            hidden=tuple(ck.config["hidden"]),
+            feature_scale=float(ck.config["feature_scale"]),
+        )
+        z, zdot = np.concatenate([ck.dem.z, ck.rl.z]), np.concatenate([ck.dem.zdot, ck.rl.zdot])
+        print_epochs(mission.replace(learned_cbf=cfg), z, zdot)
+        return
     base = load_mission(ROOT / "missions/collision.yaml")
     with tempfile.TemporaryDirectory() as tmp:
         demos, _ = record_demos(
@@ -113,18 +141,11 @@ def main() -> None:
             model = res.fit.model_numpy()
         # A refit's size (about 20,000 expert features on obstacles after 2,000 episodes): the
         # 40 episodes' pairs four times over, each copy moved by up to 1 mm.
-        torch.set_num_threads(1)
         rng = np.random.default_rng(1)
         z = np.concatenate(
             [res.dem.z + rng.uniform(-1e-3, 1e-3, res.dem.z.shape) for _ in range(4)]
         )
-        zdot = np.tile(res.dem.zdot, (4, 1))
-        sets, ref, new, ratio = epoch_times(base, z, zdot)
-        print(
-            f"[epoch] {len(sets.z_exp):,} expert features, {len(sets.z_layer):,} layer samples, "
-            f"1 thread: autograd through hinge_terms {ref:.1f} ms (1.00x), FitChunks {new:.1f} ms "
-            f"({ratio:.2f}x); medians of 5 alternated rounds of 10 epochs"
-        )
+        print_epochs(base, z, np.tile(res.dem.zdot, (4, 1)))
     for m in (load_mission(ROOT / "missions/connectivity.yaml"), ring8()):
         analytic = tick_times(m, LookaheadBarriers(m.zone, 0.05))
         learned = tick_times(m, LearnedBarriers(m.zone, model, 0.05))
