@@ -96,6 +96,24 @@ def test_n_step_writer_folds_each_episode_up_to_its_end():
             assert buf.terminated[i] == float(ends_terminal[e] and t + k == length)
 
 
+def test_mini_batches_carry_steps_once_any_row_spans_several():
+    # gamma^k for k > 1 needs each row's k; one-step buffers leave it out (gamma itself).
+    buf = ReplayBuffer(10, 1, 1)
+    one = np.ones((4, 1))
+    buf.add(one, one, one, np.ones(4), one, np.zeros(4))
+    batch = buf.sample(6, np.random.default_rng(0))
+    assert batch.steps is None
+    torch.testing.assert_close(batch.discount(0.9), torch.full((6,), 0.9))
+    buf.add(one[:1], one[:1], one[:1], np.ones(1), one[:1], np.zeros(1), steps=3)
+    batch = buf.sample(50, np.random.default_rng(1))
+    assert batch.steps is not None and set(batch.steps.tolist()) == {1.0, 3.0}
+    want = torch.where(batch.steps == 3.0, 0.9**3, 0.9)
+    torch.testing.assert_close(batch.discount(0.9), want)
+    restored = ReplayBuffer(10, 1, 1)
+    restored.load_state_dict(buf.state_dict())
+    assert restored.sample(4, np.random.default_rng(2)).steps is not None
+
+
 @LEARNERS
 def test_target_smoothing_noise_is_clipped(learner):
     cfg = dataclasses.replace(TD3Config(), hidden=(8,), policy_noise=100.0, noise_clip=0.0)
