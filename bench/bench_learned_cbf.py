@@ -10,7 +10,6 @@ the expert pairs, P_dem and P_RL, of a fit's checkpoint, e.g. a training run's `
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import platform
 import sys
 import tempfile
@@ -102,11 +101,7 @@ def main() -> None:
     if args.epoch_from:
         ck = load_checkpoint(args.epoch_from)
         mission = load_mission(ROOT / "missions/collision.yaml")
-        cfg = dataclasses.replace(
-            mission.learned_cbf,
-            hidden=tuple(ck.config["hidden"]),
-            feature_scale=float(ck.config["feature_scale"]),
-        )
+        cfg = cbf.checkpoint_config(ck, mission)
         z, zdot = np.concatenate([ck.dem.z, ck.rl.z]), np.concatenate([ck.dem.zdot, ck.rl.zdot])
         print_epochs(mission.replace(learned_cbf=cfg), z, zdot)
         return

@@ -30,6 +30,7 @@ from flightlab.errors import ConfigError
 from flightlab.mission import Mission
 from flightlab.plots import plot_barriers
 from flightlab.records import load_records, write_json_atomic
+from flightlab.settings.learning import LearnedCbf
 from flightlab.settings.safety import CbfLayer
 from safety.cbf import class_k
 from safety.chain import check_compatible
@@ -128,6 +129,18 @@ def _report(
     )
 
 
+def checkpoint_config(ckpt: Checkpoint, mission: Mission) -> LearnedCbf:
+    """The mission's ``learned_cbf`` with the checkpoint's feature map and network shape, which
+    win over the mission's: a refit continues the same function."""
+    saved = ckpt.config
+    return dataclasses.replace(
+        mission.learned_cbf,
+        lookahead_m=ckpt.lookahead_m,
+        hidden=tuple(saved["hidden"]),
+        feature_scale=float(saved["feature_scale"]),
+    )
+
+
 def refit(ckpt: Checkpoint, mission: Mission, states: np.ndarray, actions: np.ndarray) -> CbfResult:
     """Aggregate runtime pairs into P_exp = P_dem u P_RL and refit from the previous parameters.
 
@@ -143,16 +156,8 @@ def refit(ckpt: Checkpoint, mission: Mission, states: np.ndarray, actions: np.nd
         dataclasses.replace(layer, alpha=ckpt.alpha[0], alpha_gain=ckpt.alpha[1]),
         "checkpoint",
     )
-    # The checkpoint's feature map and network shape win over the mission's: a refit continues
-    # the same function.
-    saved = ckpt.config
-    cfg = dataclasses.replace(
-        mission.learned_cbf,
-        lookahead_m=ckpt.lookahead_m,
-        hidden=tuple(saved["hidden"]),
-        feature_scale=float(saved["feature_scale"]),
-    )
-    mission = mission.replace(learned_cbf=cfg)
+    mission = mission.replace(learned_cbf=checkpoint_config(ckpt, mission))
+    cfg = mission.learned_cbf
     alpha = ckpt.alpha
     new, counts = select_runtime_pairs(states, actions, mission.zone, ckpt.model_numpy(), cfg)
     rl = PairData(

@@ -78,9 +78,13 @@ class BarrierNet(torch.nn.Module):
             out = 0.5 * (out + self.mlp(-s)[..., 0])
         return out
 
+    def linears(self) -> list[torch.nn.Linear]:
+        """The MLP's linear layers, input first."""
+        return [m for m in self.mlp if isinstance(m, torch.nn.Linear)]
+
     def to_numpy(self) -> NumpyBarrier:
         """The inference-only copy for the filter (numpy float64 of the weights)."""
-        lin = [m for m in self.mlp if isinstance(m, torch.nn.Linear)]
+        lin = self.linears()
         return NumpyBarrier(
             [m.weight.detach().cpu().numpy().astype(float) for m in lin],
             [m.bias.detach().cpu().numpy().astype(float) for m in lin],
@@ -90,7 +94,7 @@ class BarrierNet(torch.nn.Module):
 
     def load_numpy(self, model: NumpyBarrier) -> None:
         """Take the weights of ``model`` (of the same shape): a refit continues a checkpoint."""
-        lin = [m for m in self.mlp if isinstance(m, torch.nn.Linear)]
+        lin = self.linears()
         if [tuple(m.weight.shape) for m in lin] != [w.shape for w in model.weights]:
             raise ValueError(
                 f"the network's layers {[tuple(m.weight.shape) for m in lin]} differ from the "
@@ -326,7 +330,7 @@ def _barrier_backward(
 
 
 def _params(net: BarrierNet) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
-    lin = [m for m in net.mlp if isinstance(m, torch.nn.Linear)]
+    lin = net.linears()
     return [m.weight for m in lin], [m.bias for m in lin]
 
 
