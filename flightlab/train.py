@@ -425,7 +425,7 @@ class Trainer:
                 )
             )
             if averaging:
-                self.average.update(self.agent.actor)
+                self.average.update()
         return metrics
 
     def _delivered_module(self) -> torch.nn.Module:

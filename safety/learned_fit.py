@@ -23,7 +23,8 @@ Whether the fit meets the paper's sufficient conditions is ``safety/learned_repo
 **Gradient.** :func:`hinge_terms` is the loss by autograd (dh/dz by a backward pass, then a
 second backward through it): the reference. The fit itself takes the gradient from
 :class:`FitChunks`, written out: dh/dz . zdot in forward mode beside h, one backward pass by
-hand, in chunks that stay in cache (tested equal to the reference's gradient).
+hand over the points whose hinge is active, in chunks that stay in cache (tested equal to the
+reference's gradient).
 
 Example::
 
@@ -345,7 +346,12 @@ class FitChunks:
     (forward mode for dh/dz . zdot, then one backward pass by hand) in place of autograd's double
     backward, over chunks of ``size`` expert features and ``size`` layer samples (float32
     tensors, built once per fit), each weighted by its share of X_bar_safe, X_L and P_exp.
-    Tested equal to autograd's gradient of :func:`total_loss` over the whole sets."""
+
+    The backward pass runs over the points whose hinge is active alone (an inactive hinge has a
+    zero gradient), with the forward pass redone on them; the rate's tangent only where T_e's
+    hinge is active. On the last refit of an obstacles run, about one point in four was active
+    and one in fifty needed the tangent. Tested equal to autograd's gradient of
+    :func:`total_loss` over the whole sets."""
 
     def __init__(self, sets: Sets, size: int = FIT_CHUNK) -> None:
         f32 = torch.float32
@@ -381,8 +387,8 @@ class FitChunks:
         theta2 = sum((p**2).sum() for p in net.parameters())
         total = {"T_s": 0.0, "T_u": 0.0, "T_e": 0.0}
         for part, w_s, w_u, w_e in self.parts:
-            h_e, hdot, cache_e = _barrier_forward(net, part.z_exp, part.zdot_exp)
-            h_l, _, cache_l = _barrier_forward(net, part.z_layer, None)
+            h_e, hdot, _ = _barrier_forward(net, part.z_exp, part.zdot_exp)
+            h_l, _, _ = _barrier_forward(net, part.z_layer, None)
             # The hinges by autograd on the per-point values (cheap), the network by hand.
             leaves = [v.detach().requires_grad_(True) for v in (h_e, hdot, h_l)]
             with torch.enable_grad():
@@ -398,14 +404,36 @@ class FitChunks:
             for k, w in (("T_s", w_s), ("T_u", w_u), ("T_e", w_e)):
                 total[k] += w * float(terms[k])
             if len(h_e):
-                _barrier_backward(net, cache_e, _or_zeros(g_e, h_e), _or_zeros(g_d, h_e), dws, dbs)
+                g_e, g_d = _or_zeros(g_e, h_e), _or_zeros(g_d, h_e)
+                rate = g_d != 0  # T_e's hinge is active: the rate's tangent is needed
+                _active_backward(net, part.z_exp, part.zdot_exp, rate, g_e, g_d, dws, dbs)
+                _active_backward(net, part.z_exp, None, (g_e != 0) & ~rate, g_e, None, dws, dbs)
             if len(h_l) and g_l is not None:
-                _barrier_backward(net, cache_l, g_l, None, dws, dbs)
+                _active_backward(net, part.z_layer, None, g_l != 0, g_l, None, dws, dbs)
         for p, grad in zip([*ws, *bs], [*dws, *dbs], strict=True):
             p.grad = grad.add_(p, alpha=2.0 * cfg.lambda_theta)
         out = {k: torch.tensor(v) for k, v in total.items()} | {"theta2": theta2}
         out["loss"] = total_loss(out, cfg)
         return out
+
+
+def _active_backward(
+    net: BarrierNet,
+    z: torch.Tensor,
+    zdot: torch.Tensor | None,
+    rows: torch.Tensor,
+    g: torch.Tensor,
+    gd: torch.Tensor | None,
+    dws: list[torch.Tensor],
+    dbs: list[torch.Tensor],
+) -> None:
+    """:func:`_barrier_backward` of ``g . h + gd . hdot`` over the ``rows`` (a mask) alone, the
+    forward pass redone on them (the other rows' adjoints are zero)."""
+    idx = rows.nonzero()[:, 0]
+    if not len(idx):
+        return
+    _, _, cache = _barrier_forward(net, z[idx], None if zdot is None else zdot[idx])
+    _barrier_backward(net, cache, g[idx], None if gd is None else gd[idx], dws, dbs)
 
 
 def _or_zeros(g: torch.Tensor | None, like: torch.Tensor) -> torch.Tensor:

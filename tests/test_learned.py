@@ -384,21 +384,43 @@ def test_the_losss_gradient_is_that_of_each_term_on_its_own_points():
     assert any(float(a.abs().max()) > 0 for a in got)
 
 
+def _hinge_inputs(net, sets):
+    """h at the expert features, dh/dz . zdot there, and h at the layer samples (autograd)."""
+    ze = torch.as_tensor(sets.z_exp, dtype=torch.float32).requires_grad_(True)
+    h = net(ze)
+    (dh,) = torch.autograd.grad(h.sum(), ze)
+    with torch.no_grad():
+        hdot = (dh * torch.as_tensor(sets.zdot_exp, dtype=torch.float32)).sum(1)
+        return h.detach(), hdot, net(torch.as_tensor(sets.z_layer, dtype=torch.float32))
+
+
+def _between(v: torch.Tensor) -> float:
+    """Halfway between the two middle values of ``v``: a margin with no row at its kink."""
+    s = v.sort().values
+    return float(s[len(s) // 2 - 1] + s[len(s) // 2]) / 2
+
+
 @pytest.mark.parametrize(
-    "n_exp, n_layer, hidden, symmetric, cubic",
+    "n_exp, n_layer, hidden, symmetric, cubic, partly_off",
     [
-        (40, 15, (8, 8), True, False),
-        (9, 30, (8, 8), True, True),
-        (40, 15, (6, 5, 4), False, True),
-        (20, 12, (5,), True, False),
+        (40, 15, (8, 8), True, False, False),
+        (9, 30, (8, 8), True, True, False),
+        (40, 15, (6, 5, 4), False, True, False),
+        (20, 12, (5,), True, False, False),
+        (40, 15, (8, 8), True, False, True),
+        (9, 30, (8, 8), True, True, True),
+        (40, 15, (6, 5, 4), False, True, True),
     ],
 )
 def test_the_chunked_loss_has_the_whole_sets_loss_and_gradient(
-    n_exp, n_layer, hidden, symmetric, cubic
+    n_exp, n_layer, hidden, symmetric, cubic, partly_off
 ):
     # FitChunks' gradient, written out, against autograd's through hinge_terms: chunks of 7,
     # the last ones partial, some without layer samples (or without expert features),
-    # X_bar_safe a part of P_exp; the weights must make the chunks' sum the loss.
+    # X_bar_safe a part of P_exp; the weights must make the chunks' sum the loss. With
+    # ``partly_off`` the margins sit at the medians, so that each set also holds rows whose
+    # hinge is off (FitChunks' backward pass skips them) and P_exp holds rows where only T_s
+    # is on (no rate tangent).
     cfg = dataclasses.replace(CFG, gamma_safe=0.5, gamma_unsafe=0.2, gamma_exp=1.0)
     rng = np.random.default_rng(4)
     mask = rng.uniform(size=n_exp) < 0.6
@@ -416,6 +438,22 @@ def test_the_chunked_loss_has_the_whole_sets_loss_and_gradient(
     def alpha(h):
         return 2.0 * h**3 if cubic else 2.0 * h
 
+    if partly_off:
+        shift = _between(_hinge_inputs(net, sets)[2]) + 0.05
+        with torch.no_grad():
+            net.linears()[-1].bias -= shift
+        h, hdot, h_l = _hinge_inputs(net, sets)
+        cfg = dataclasses.replace(
+            CFG,
+            gamma_safe=max(_between(h[torch.as_tensor(mask)]), 1e-3),
+            gamma_unsafe=0.05,
+            gamma_exp=max(_between(hdot + alpha(h)), 1e-3),
+        )
+        rate_on = cfg.gamma_exp - (hdot + alpha(h)) > 0
+        safe_on = (cfg.gamma_safe - h > 0) & torch.as_tensor(mask)
+        layer_on = cfg.gamma_unsafe + h_l > 0
+        assert (~rate_on & ~safe_on).any() and (safe_on & ~rate_on).any()
+        assert (~layer_on).any() and layer_on.any()
     want_terms = hinge_terms(net, sets, cfg, alpha)
     want_loss = total_loss(want_terms, cfg)
     want = torch.autograd.grad(want_loss, list(net.parameters()))

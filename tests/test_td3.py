@@ -518,13 +518,16 @@ def test_the_default_pre_tanh_penalty_keeps_a_pushed_down_actor_out_of_saturatio
     assert plain.min() < -5.0  # tanh' < 2e-4: saturated
 
 
-def test_the_weight_average_follows_the_actor_with_its_time_constant():
-    agent = TD3(3, 2, TD3Config(hidden=(8, 8), batch_size=8, policy_delay=1))
+@LEARNERS
+def test_the_weight_average_follows_the_actor_with_its_time_constant(learner):
+    # TD3's actor lies in one buffer (one step on the two buffers), the reference's does not.
+    agent = learner(3, 2, TD3Config(hidden=(8, 8), batch_size=8, policy_delay=1))
     average = WeightAverage(agent.actor, horizon=4)
+    assert (average._theirs_flat is not None) == (learner is TD3)
     expected = [p.detach().clone() for p in agent.actor.parameters()]
     for k in range(6):
         agent.update(tiny_batch(seed=k))
-        average.update(agent.actor)
+        average.update()
         for e, p in zip(expected, agent.actor.parameters(), strict=True):
             e += (p.detach() - e) / 4  # theta_bar <- theta_bar + (theta - theta_bar) / horizon
     for a, e, p in zip(

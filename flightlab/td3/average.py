@@ -14,7 +14,7 @@ Example::
     average = WeightAverage(agent.actor, horizon=6000)
     for _ in range(n):
         agent.update(buffer.sample(256, rng))
-        average.update(agent.actor)
+        average.update()
     average.module                    # an Actor with the averaged weights
 """
 
@@ -24,28 +24,54 @@ import copy
 
 import torch
 
+from flightlab.td3.fast import flatten_parameters
+
 
 class WeightAverage:
     """``theta_bar <- theta_bar + (theta - theta_bar) / horizon`` after every update, starting
-    from the source's weights: a time constant of ``horizon`` updates."""
+    from the source's weights: a time constant of ``horizon`` updates.
+
+    The average follows the module it was made from. Its own weights lie in one buffer; where
+    the source's do too (:class:`~flightlab.td3.TD3`'s, see
+    :func:`~flightlab.td3.fast.flatten_parameters`), a step is one operation on the two buffers.
+    """
 
     def __init__(self, source: torch.nn.Module, horizon: int) -> None:
         if horizon < 1:
             raise ValueError(f"horizon must be at least 1 update, got {horizon}")
         self.horizon = int(horizon)
         self.module = copy.deepcopy(source).requires_grad_(False)
+        self._flat = flatten_parameters(self.module)
+        self._theirs = list(source.parameters())
         self._mine = list(self.module.parameters())
+        self._theirs_flat = _one_buffer(self._theirs)
 
     @torch.no_grad()
-    def update(self, source: torch.nn.Module) -> None:
-        """One update's step toward ``source``'s current weights."""
-        theirs = list(source.parameters())
-        if len(theirs) != len(self._mine):
-            raise ValueError(f"{len(theirs)} parameters to average into {len(self._mine)}")
-        torch._foreach_lerp_(self._mine, theirs, 1.0 / self.horizon)
+    def update(self) -> None:
+        """One update's step toward the source's current weights."""
+        if self._theirs_flat is not None:
+            self._flat.lerp_(self._theirs_flat, 1.0 / self.horizon)
+        else:
+            torch._foreach_lerp_(self._mine, self._theirs, 1.0 / self.horizon)
 
     def state_dict(self) -> dict[str, torch.Tensor]:
         return {k: v.clone() for k, v in self.module.state_dict().items()}
 
     def load_state_dict(self, d: dict[str, torch.Tensor]) -> None:
         self.module.load_state_dict(d)
+
+
+def _one_buffer(params: list[torch.Tensor]) -> torch.Tensor | None:
+    """A 1-D view of ``params`` where they lie back to back in one storage, in order; else
+    None."""
+    if not params:
+        return None
+    storage = params[0].untyped_storage()
+    start = offset = params[0].storage_offset()
+    for p in params:
+        same = p.untyped_storage().data_ptr() == storage.data_ptr()
+        if not (same and p.storage_offset() == offset and p.is_contiguous()):
+            return None
+        offset += p.numel()
+    with torch.no_grad():
+        return params[0].new_empty(0).set_(storage, start, (offset - start,))
