@@ -4,7 +4,8 @@ through ``hinge_terms`` (the reference), alternated in this run; and the per-tic
 CBF-QP filter with the learned h (baseline: the analytic barriers, same run).
 
 Run: ``python bench/bench_learned_cbf.py`` (``--epoch-from CBF.pt``: only the epoch comparison, on
-the expert pairs, P_dem and P_RL, of a fit's checkpoint, e.g. a training run's ``cbf.pt``).
+the expert pairs, P_dem and P_RL, of a fit's checkpoint, from its weights, e.g. a training run's
+``cbf.pt``).
 """
 
 from __future__ import annotations
@@ -54,12 +55,16 @@ def tick_times(mission, barrier, ticks=1500):
     return np.array(out)
 
 
-def epoch_times(mission, z, zdot, rounds=5, epochs=10):
+def epoch_times(mission, z, zdot, rounds=5, epochs=10, init=None):
     """ms per epoch of the loss's gradient on the expert pairs ``z``, ``zdot``: autograd through
-    ``hinge_terms`` over the whole sets, and ``FitChunks``; medians of alternated rounds."""
+    ``hinge_terms`` over the whole sets, and ``FitChunks``; medians of alternated rounds. The
+    network has the weights of ``init`` (a fit's model: where a refit starts, with the hinges
+    it leaves active), else fresh ones (where a first fit starts)."""
     cfg = mission.learned_cbf
     sets = build_sets(z, zdot, cfg, np.random.default_rng(0))
     net = BarrierNet(2, cfg.hidden, cfg.feature_scale)
+    if init is not None:
+        net.load_numpy(init)
     chunks = FitChunks(sets)
 
     def alpha(h):
@@ -83,9 +88,9 @@ def epoch_times(mission, z, zdot, rounds=5, epochs=10):
     return sets, float(np.median(ref)), float(np.median(new)), float(np.median(ref / new))
 
 
-def print_epochs(mission, z, zdot) -> None:
+def print_epochs(mission, z, zdot, init=None) -> None:
     torch.set_num_threads(1)
-    sets, ref, new, ratio = epoch_times(mission, z, zdot)
+    sets, ref, new, ratio = epoch_times(mission, z, zdot, init=init)
     print(
         f"[epoch] {len(sets.z_exp):,} expert features, {len(sets.z_layer):,} layer samples, "
         f"1 thread: autograd through hinge_terms {ref:.1f} ms (1.00x), FitChunks {new:.1f} ms "
@@ -103,7 +108,7 @@ def main() -> None:
         mission = load_mission(ROOT / "missions/collision.yaml")
         cfg = cbf.checkpoint_config(ck, mission)
         z, zdot = np.concatenate([ck.dem.z, ck.rl.z]), np.concatenate([ck.dem.zdot, ck.rl.zdot])
-        print_epochs(mission.replace(learned_cbf=cfg), z, zdot)
+        print_epochs(mission.replace(learned_cbf=cfg), z, zdot, init=ck.model_numpy())
         return
     base = load_mission(ROOT / "missions/collision.yaml")
     with tempfile.TemporaryDirectory() as tmp:
@@ -135,12 +140,13 @@ def main() -> None:
             )
             model = res.fit.model_numpy()
         # A refit's size (about 20,000 expert features on obstacles after 2,000 episodes): the
-        # 40 episodes' pairs four times over, each copy moved by up to 1 mm.
+        # 40 episodes' pairs four times over, each copy moved by up to 1 mm, from the 40
+        # episodes' fit.
         rng = np.random.default_rng(1)
         z = np.concatenate(
             [res.dem.z + rng.uniform(-1e-3, 1e-3, res.dem.z.shape) for _ in range(4)]
         )
-        print_epochs(base, z, np.tile(res.dem.zdot, (4, 1)))
+        print_epochs(base, z, np.tile(res.dem.zdot, (4, 1)), init=model)
     for m in (load_mission(ROOT / "missions/connectivity.yaml"), ring8()):
         analytic = tick_times(m, LookaheadBarriers(m.zone, 0.05))
         learned = tick_times(m, LearnedBarriers(m.zone, model, 0.05))

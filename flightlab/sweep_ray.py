@@ -260,6 +260,8 @@ def _run(
     try:
         _drive(ray, index, refs, session, say, poll_s, status_every_s)
     except KeyboardInterrupt:
+        # A run that started since the last poll has a heartbeat the index has not read yet.
+        _read_heartbeats(index, refs, session, lambda line: None)
         for r in refs.values():
             if r.state == "running":
                 r.state = "pending"
@@ -311,18 +313,7 @@ def _drive(
                     f"{s['final_success_rate']:.0%}, {s.get('wall_s', 0):.0f} s of training"
                 )
             changed = True
-        for r in refs.values():
-            beat = read_heartbeat(index.run_dir(r.spec.name))
-            if beat is None or beat.get("session") != session:
-                continue
-            if r.state != "running" or beat.get("started") != r.started:
-                r.state, r.started = "running", beat.get("started")
-                r.node_id, r.host = beat.get("node_id"), beat.get("host")
-                r.attempts = int(beat.get("attempt") or 1)
-                say(f"running {r.spec.name} on node {(r.node_id or '?')[:8]} ({r.host})")
-                changed = True
-            r.episodes_done = int(beat.get("episodes_done") or 0)
-            r.resumed_from = beat.get("resumed_from", r.resumed_from)
+        changed = _read_heartbeats(index, refs, session, say) or changed
         now = time.monotonic()
         if changed or now - last_status >= status_every_s:
             say(index.progress_line())
@@ -331,3 +322,24 @@ def _drive(
             index.write()
             last_write = now
     index.write()
+
+
+def _read_heartbeats(
+    index: SweepIndex, refs: dict[Any, Any], session: str, say: Callable[[str], None]
+) -> bool:
+    """Take the runs in flight's heartbeats of this ``session`` into the index; whether a run
+    started (or started again) since the last look."""
+    changed = False
+    for r in refs.values():
+        beat = read_heartbeat(index.run_dir(r.spec.name))
+        if beat is None or beat.get("session") != session:
+            continue
+        if r.state != "running" or beat.get("started") != r.started:
+            r.state, r.started = "running", beat.get("started")
+            r.node_id, r.host = beat.get("node_id"), beat.get("host")
+            r.attempts = int(beat.get("attempt") or 1)
+            say(f"running {r.spec.name} on node {(r.node_id or '?')[:8]} ({r.host})")
+            changed = True
+        r.episodes_done = int(beat.get("episodes_done") or 0)
+        r.resumed_from = beat.get("resumed_from", r.resumed_from)
+    return changed
