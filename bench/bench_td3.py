@@ -11,11 +11,13 @@ float32 matrices, measured in the same rounds: no implementation of the same flo
 exceeds it. It is given twice: with the operands in the core's cache (the same pair each time), and
 with operands from L3 (32 pairs in turn), which is where an update finds most of its own.
 
-Run: ``python bench/bench_td3.py`` (needs ``pip install stable-baselines3``; both on one thread).
+Run: ``python bench/bench_td3.py`` (needs ``pip install stable-baselines3``; both on one thread,
+as a training run uses; ``--threads N`` gives both N).
 """
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import platform
 import time
@@ -58,7 +60,7 @@ def update_macs(n_obs: int, n_act: int, hidden: tuple[int, ...], batch: int, del
 
 
 def gemm(batch: int, width: int, pairs: int = 1):
-    """One round -> float32 FLOP/s of (batch, width) @ (width, width) on this thread.
+    """One round -> float32 FLOP/s of (batch, width) @ (width, width) on the threads set.
 
     ``pairs`` = 1 multiplies the same operands each time, which stay in the core's cache;
     ``pairs`` = 32 cycles through 32 pairs (16 MiB at (256, 256): more than L2, less than L3),
@@ -151,9 +153,15 @@ def sb3(n_obs, n_act, cfg):
 
 
 def main() -> None:
-    torch.set_num_threads(1)
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--threads", type=int, default=1, help="torch threads of both (1)")
+    threads = parser.parse_args().threads
+    if threads < 1:
+        parser.error(f"--threads {threads}: give 1 or more")
+    torch.set_num_threads(threads)
     print(
-        f"machine: {platform.machine()}, python {platform.python_version()}, torch {torch.__version__}, 1 thread"
+        f"machine: {platform.machine()}, python {platform.python_version()}, "
+        f"torch {torch.__version__}, {threads} thread{'s' if threads > 1 else ''}"
     )
     m = load_mission(ROOT / "missions/collision.yaml")
     n_obs, n_act = obs_dim(m), 2 * m.n_agents
@@ -185,7 +193,7 @@ def main() -> None:
         )
         print(
             f"[roofline] hidden {hidden}: {2 * macs / 1e6:.0f} MFLOP per update at the "
-            f"{flops / 1e9:.1f} GFLOP/s this thread multiplies ({cfg.batch_size}, {max(hidden)}) "
+            f"{flops / 1e9:.1f} GFLOP/s these threads multiply ({cfg.batch_size}, {max(hidden)}) "
             f"by ({max(hidden)}, {max(hidden)}): at most {bound:,.0f} updates/s "
             f"({bound / base:.2f}x stable-baselines3; flightlab td3.compile at "
             f"{comp / bound:.0%} of it); with operands from L3 ({cold / 1e9:.1f} GFLOP/s) "

@@ -80,6 +80,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("runs", nargs="+", type=Path, help="run directories of 'flightlab train'")
     args = ap.parse_args()
+    for run in args.runs:
+        for name in ("summary.json", "episodes.jsonl", "evals.jsonl"):
+            if not (run / name).is_file():
+                ap.error(f"{run}: no {name}; give the directory of a finished 'flightlab train'")
     print(
         "| mission | run | wall time | CPU time | first batch | regular batches, per step "
         "| per refit | fits | last actor | episodes with a violation "

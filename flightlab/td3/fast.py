@@ -88,6 +88,10 @@ class FlatAdam:
         self.v = torch.zeros_like(params)
         self._denom = torch.empty_like(params)
         self.t = 0
+        # What next_step_sizes returns, written through a numpy view: building a new tensor
+        # from two floats costs about 8 us, a write 0.2 us.
+        self._sizes = torch.zeros(2)  # the default dtype, as torch.tensor of floats gives
+        self._sizes_np = self._sizes.numpy()
 
     @torch.no_grad()
     def step(self, grad: torch.Tensor) -> None:
@@ -101,11 +105,14 @@ class FlatAdam:
         self.params.addcdiv_(self.m, self._denom, value=-self.lr / bc1)
 
     def next_step_sizes(self) -> torch.Tensor:
-        """Count a step and return ``(lr / bc1, 1 / sqrt(bc2))`` for :meth:`functional_step`."""
+        """Count a step and return ``(lr / bc1, 1 / sqrt(bc2))`` for :meth:`functional_step`:
+        the same tensor each time, overwritten by the next call."""
         self.t += 1
         bc1 = 1.0 - self.b1**self.t
         bc2 = 1.0 - self.b2**self.t
-        return torch.tensor((self.lr / bc1, 1.0 / math.sqrt(bc2)))
+        self._sizes_np[0] = self.lr / bc1
+        self._sizes_np[1] = 1.0 / math.sqrt(bc2)
+        return self._sizes
 
     def functional_step(self, grad: torch.Tensor, step_sizes: torch.Tensor) -> None:
         """:meth:`step` with the bias corrections passed as a tensor (traceable by
