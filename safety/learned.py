@@ -94,6 +94,10 @@ def expert_pairs(
 # -- the model -----------------------------------------------------------------------------------
 
 
+#: Rows of one pass through :class:`NumpyBarrier` (larger inputs go in chunks of this many).
+CHUNK_ROWS = 1024
+
+
 def _tanh(x: np.ndarray) -> np.ndarray:
     """``tanh`` through ``exp`` (numpy's ``exp`` is vectorised, its ``tanh`` is not: 1.5x faster
     here), to within 3e-16 of ``np.tanh`` (tested)."""
@@ -160,14 +164,24 @@ class NumpyBarrier:
         # One 2-D matrix through the layers: a stack of tiny matrices would be multiplied one
         # by one (numpy's batched matmul), 10x slower at a batch of 64 environments.
         s = z.reshape(-1, d) * self.scale
+        if len(s) <= CHUNK_ROWS:
+            h, g = self._rows(s)
+        else:
+            # Rows are independent: in chunks whose layers stay in the core's cache (the
+            # validity report's 10^5 points: half the time of one pass, the same values).
+            h, g = np.empty(len(s)), np.empty_like(s)
+            for i in range(0, len(s), CHUNK_ROWS):
+                h[i : i + CHUNK_ROWS], g[i : i + CHUNK_ROWS] = self._rows(s[i : i + CHUNK_ROWS])
+        return h.reshape(lead), (g * self.scale).reshape(lead + (d,))
+
+    def _rows(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``h`` and ``dh/ds`` of the scaled rows ``s`` ``(M, d)``."""
         if self.symmetric:
             # Both halves in one pass (twice the rows, half the calls).
             h2, g2 = self._one(np.concatenate([s, -s]))
             n = len(s)
-            h, g = 0.5 * (h2[:n] + h2[n:]), 0.5 * (g2[:n] - g2[n:])
-        else:
-            h, g = self._one(s)
-        return h.reshape(lead), (g * self.scale).reshape(lead + (d,))
+            return 0.5 * (h2[:n] + h2[n:]), 0.5 * (g2[:n] - g2[n:])
+        return self._one(s)
 
 
 class LearnedBarriers:
@@ -211,6 +225,14 @@ class LearnedBarriers:
     def evaluate_batch(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`evaluate` of E joint states ``(E, N, 3)``: ``(E, m)`` and ``(E, m, N, 3)``."""
         states = np.asarray(states, float)
+        h, dh = self.pair_values_batch(states)
+        ha, dha = self.analytic.evaluate_batch(states)
+        return np.concatenate([h, ha], axis=1), np.concatenate([dh, dha], axis=1)
+
+    def pair_values_batch(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`pair_values` of E joint states ``(E, N, 3)``: ``(E, P)`` and
+        ``(E, P, N, 3)``."""
+        states = np.asarray(states, float)
         h, g = self.model(pair_features(states, self.l))  # (E, P), (E, P, 2)
         # dz/dx of pair (i, j): +dq_j/dx_j on agent j, -dq_i/dx_i on agent i (pair_jacobian).
         th = states[..., 2]
@@ -224,5 +246,4 @@ class LearnedBarriers:
         r = np.arange(len(self._pi))
         dh[:, r, self._pj] = np.einsum("epk,epka->epa", g, dq[:, self._pj])
         dh[:, r, self._pi] = -np.einsum("epk,epka->epa", g, dq[:, self._pi])
-        ha, dha = self.analytic.evaluate_batch(states)
-        return np.concatenate([h, ha], axis=1), np.concatenate([dh, dha], axis=1)
+        return h, dh

@@ -149,6 +149,55 @@ def test_numpy_barrier_matches_autograd_and_finite_differences():
     np.testing.assert_allclose(nb(-z)[0], h, atol=1e-12)  # symmetric in the pair's order
 
 
+def test_a_large_input_goes_through_the_numpy_barrier_in_chunks_with_the_same_values():
+    import safety.learned as learned
+
+    torch.manual_seed(0)
+    nb = BarrierNet(2, (16, 16), 3.0).to_numpy()
+    n = 3 * learned.CHUNK_ROWS + 17  # three whole chunks and a remainder
+    z = np.random.default_rng(5).normal(size=(n, 2))
+    h, g = nb(z)
+    assert h.shape == (n,) and g.shape == (n, 2)
+    picks = [0, learned.CHUNK_ROWS - 1, learned.CHUNK_ROWS, 2 * learned.CHUNK_ROWS + 3, n - 1]
+    for i in picks:  # one row alone, far below the chunk size
+        hi, gi = nb(z[i : i + 1])
+        np.testing.assert_allclose(h[i], hi[0], rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(g[i], gi[0], rtol=1e-12, atol=1e-14)
+    whole = learned.CHUNK_ROWS
+    try:
+        learned.CHUNK_ROWS = 10**9
+        h1, g1 = nb(z)
+    finally:
+        learned.CHUNK_ROWS = whole
+    np.testing.assert_allclose(h, h1, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(g, g1, rtol=1e-12, atol=1e-14)
+
+
+def test_the_derivative_conditions_sup_is_the_best_corner_of_the_action_box():
+    from itertools import product
+
+    from flightlab import dynamics
+    from safety.cbf import class_k
+    from safety.learned_report import derivative_condition_sup
+
+    m = make_mission("swap4")
+    torch.manual_seed(2)
+    b = LearnedBarriers(m.zone, BarrierNet(2, (8,), 2.0).to_numpy(), 0.05)
+    rng = np.random.default_rng(7)
+    states = m.starts + rng.normal(0, 0.3, (5, 4, 3))
+    low, high, alpha = m.actions.low, m.actions.high, class_k("linear", 2.0)
+    sup = derivative_condition_sup(b, states, low, high, alpha)
+    n_pairs = 6
+    assert sup.shape == (5, n_pairs)
+    for e, x in enumerate(states):
+        h, dh = b.evaluate(x)
+        h, dh = h[:n_pairs], dh[:n_pairs]
+        lg = np.einsum("pnk,nkj->pnj", dh, dynamics.g(x)).reshape(n_pairs, -1)
+        corners = np.array(list(product(*zip(np.tile(low, 4), np.tile(high, 4)))))  # (256, 8)
+        brute = (lg @ corners.T).max(axis=1) + alpha(h)
+        np.testing.assert_allclose(sup[e], brute, rtol=1e-12, atol=1e-12)
+
+
 def test_learned_barrier_rows_and_state_gradient():
     m = make_mission("swap4")
     torch.manual_seed(1)
