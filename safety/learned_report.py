@@ -115,9 +115,8 @@ def derivative_condition_sup(
     bound its coefficient prefers)."""
     states = np.asarray(states, float)
     h, dh = barriers.pair_values_batch(states)  # (E, P), (E, P, N, 3)
-    a = np.einsum("epnk,enkj->epnj", dh, dynamics.g(states))  # (E, P, N, 2)
-    lf = np.einsum("epnk,enk->ep", dh, dynamics.f(states))
-    best = np.maximum(a * low, a * high).sum(axis=(2, 3))
+    lf, lg = dynamics.lie_derivatives(dh, states)  # (E, P), (E, P, N, 2)
+    best = np.maximum(lg * low, lg * high).sum(axis=(2, 3))
     return lf + best + alpha(h)
 
 
