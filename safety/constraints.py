@@ -35,14 +35,14 @@ def separations(state: np.ndarray) -> np.ndarray:
     """Pairwise distances ``(..., P)`` between agents, pairs in :func:`pair_indices` order, m."""
     pos = np.asarray(state)[..., :2]
     i, j = pair_indices(pos.shape[-2])
-    return np.linalg.norm(pos[..., i, :] - pos[..., j, :], axis=-1)
+    return pair_distances(pos, i, j)
 
 
 def pair_distances(state: np.ndarray, i: np.ndarray, j: np.ndarray) -> np.ndarray:
     """Distances ``(..., P)`` between the agents of the pairs ``(i[p], j[p])``, m."""
     pos = np.asarray(state)[..., :2]
     d = pos[..., i, :] - pos[..., j, :]
-    # The sum of squares in np.linalg.norm's order: the same numbers as separations().
+    # The sum of squares in np.linalg.norm's order (the same numbers), without its overhead.
     return np.sqrt(d[..., 0] * d[..., 0] + d[..., 1] * d[..., 1])
 
 
@@ -55,8 +55,11 @@ class PairSubset(NamedTuple):
 
 def obstacle_distances(state: np.ndarray, centres: np.ndarray) -> np.ndarray:
     """Distance of every agent's centre to every obstacle's centre, ``(..., N, K)``, m."""
-    pos = np.asarray(state)[..., :2]
-    return np.linalg.norm(pos[..., :, None, :] - centres, axis=-1)
+    pos = np.asarray(state)
+    dx = pos[..., :, None, 0] - centres[:, 0]
+    dy = pos[..., :, None, 1] - centres[:, 1]
+    # np.linalg.norm's arithmetic over (dx, dy): the same numbers in a third to half the time.
+    return np.sqrt(dx * dx + dy * dy)
 
 
 @dataclass(frozen=True)
@@ -122,7 +125,7 @@ class SafeZone:
         if self.boundary_margin is not None:
             x, y = state[..., 0], state[..., 1]
             b = self.bounds
-            inside = np.minimum.reduce([x - b[0], b[1] - x, y - b[2], b[3] - y])
+            inside = np.minimum(np.minimum(np.minimum(x - b[0], b[1] - x), y - b[2]), b[3] - y)
             boundary = inside - self.boundary_margin
         else:
             boundary = np.zeros(lead + (0,))

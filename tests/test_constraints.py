@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from safety.barriers import LookaheadBarriers
-from safety.constraints import SafeZone, separations
+from safety.constraints import SafeZone, obstacle_distances, separations
 from tests.conftest import make_mission
 
 
@@ -34,6 +34,23 @@ def test_hand_computed_margins_and_violations():
     # Push agent 0 1 cm into the obstacle's keep-out radius.
     x[0, 1] = 0.74
     assert zone.violations(x)["obstacle"] == pytest.approx(0.01)
+
+
+def test_the_distances_are_np_linalg_norms_bit_for_bit():
+    """The distances are written out for speed; runs stay reproducible only if they are the very
+    numbers np.linalg.norm gives (the flight's records and the shield's decisions compare them)."""
+    rng = np.random.default_rng(3)
+    states = rng.normal(0.0, 2.0, (10, 7, 4, 3))  # a shield's (H, K, N, 3) rollout shape
+    centres = rng.normal(0.0, 1.0, (5, 2))
+    pos = states[..., :2]
+    np.testing.assert_array_equal(
+        obstacle_distances(states, centres),
+        np.linalg.norm(pos[..., :, None, :] - centres, axis=-1),
+    )
+    i, j = np.triu_indices(4, 1)
+    np.testing.assert_array_equal(
+        separations(states), np.linalg.norm(pos[..., i, :] - pos[..., j, :], axis=-1)
+    )
 
 
 def test_batched_evaluation_matches_single():

@@ -384,7 +384,9 @@ def test_protected_rows_are_kept_and_weighted_as_demonstrations():
 @pytest.mark.slow  # compiling costs 15-35 s here; .ci/run runs it
 @pytest.mark.parametrize("bc, preact", [(0.0, 0.0), (0.4, 0.1)])
 def test_compiled_update_equals_the_eager_update(bc, preact):
-    """td3.compile traces the same arithmetic: five updates agree with the eager path."""
+    """td3.compile traces the same arithmetic: five updates agree with the eager path, each
+    through the graph of its kind (actor step or not, n-step discount or not, the layout of the
+    batch's tensors)."""
     cfg = dataclasses.replace(
         TD3Config(),
         hidden=(16, 16),
@@ -399,8 +401,11 @@ def test_compiled_update_equals_the_eager_update(bc, preact):
         b = tiny_batch(10 + k, n=32, obs=5, act=4)
         b = b._replace(executed=b.action.flip(0), bc_weight=bc * (torch.arange(32) % 2).float())
         b = b if bc else b._replace(executed=None, bc_weight=None)
-        if k % 2:  # n-step transitions (td3.n_step): gamma^k in the target
+        if k in (1, 2):  # n-step transitions (td3.n_step): gamma^k in the target
             b = b._replace(steps=(torch.arange(32) % 5 + 1).float())
+        if k == 4:  # the first update's kind with strided observations (replay's column views)
+            wide = torch.cat([b.obs, b.next_obs], dim=1)
+            b = b._replace(obs=wide[:, :5], next_obs=wide[:, 5:])
         torch.manual_seed(k)
         m1 = compiled.update(b)
         torch.manual_seed(k)
