@@ -1,13 +1,14 @@
 """Where a training run's time went, from its run directory: the table of docs/results.md's
 "2,000 episodes on one core".
 
-Per run: wall and CPU time (``summary.json``); the first batch (demonstrations, the first fit,
-the first go-to-goal check, the compile, the first episodes); the batches without a refit after
-it, per environment step (one gradient update per step at ``td3.utd`` 1, the batch's evaluation
-included); a batch with a refit, beyond its steps at that rate (the refit, its validity report,
-the go-to-goal check through the new chain); the fits' own ``fit_s`` (``cbf.pt``: the first fit +
-the refits); the delivered actor's final evaluation, the episodes with a violation, and the
-evaluations below 90 % after the first at 90 % or more.
+Per run: wall and CPU time (``summary.json``; with the final evaluations and go-to-goal check
+in runs of code that counts them); the first batch (demonstrations, the first fit, the first
+go-to-goal check, the compile, the first episodes); the batches without a refit after it, per
+environment step (one gradient update per step at ``td3.utd`` 1, the batch's evaluation
+included); a batch with a refit, beyond its steps at that rate (the refit and its validity
+report, and in runs of code that checked go-to-goal after every refit, that check); the fits'
+own ``fit_s`` (``cbf.pt``: the first fit + the refits); the delivered actor's final evaluation,
+the episodes with a violation, and the evaluations below 90 % after the first at 90 % or more.
 
 Run: ``python bench/training_time.py RUN_DIR [RUN_DIR ...]`` (directories of ``flightlab
 train``).

@@ -115,9 +115,11 @@ class Trainer:
         self.best_score: tuple[float, float] = (-1.0, -float("inf"))
         #: The deterministic evaluations during training (``evals.jsonl``).
         self.evals: list[dict[str, Any]] = []
-        #: Success rate of go-to-goal through the arm's current chain from the evaluation starts
-        #: (:meth:`goto_through_chain`); None before the first check.
+        #: Success rate of go-to-goal through the arm's chain from the evaluation starts
+        #: (:meth:`goto_through_chain`), measured on CBF fit ``goto_fit``: the first chain's at
+        #: the start of the run, the final chain's at its end; None before the first check.
         self.goto_rate: float | None = None
+        self.goto_fit: int | None = None
         #: The slow average of the actor's weights (``training.deliver: average``), from the
         #: first gradient update on; None before it and with the other settings.
         self.average: WeightAverage | None = None
@@ -365,8 +367,6 @@ class Trainer:
                 and len(self.episodes) + len(batch) < episodes  # not after the last batch
             ):
                 self._refit(pending)
-                chain = self._chain(pending)
-                self._check_chain(chain)
                 refit = True
             self._charge(t0)
             with signals.deferred():  # an interrupt ends the run between batches, not inside one
@@ -402,6 +402,7 @@ class Trainer:
 
     def _check_chain(self, chain: SafetyChain) -> None:
         self.goto_rate = self.goto_through_chain(chain)
+        self.goto_fit = self.refits
         self.progress(
             f"[{self.arm} seed {self.seed}] go-to-goal through the chain (CBF fit {self.refits}): "
             f"{self.goto_rate:.0%} of the evaluation starts reach the goals"
@@ -524,7 +525,11 @@ class Trainer:
         )
 
     def finish(self) -> TrainResult:
-        """Evaluate deterministically and write ``summary.json``."""
+        """Evaluate deterministically and write ``summary.json`` (its wall and CPU time count
+        these evaluations too; the checkpoint's, written before them, do not)."""
+        t0 = self._clocks()
+        if self.goto_fit != self.refits:  # the chain was refitted since the check at the start
+            self._check_chain(self._chain())
         chain = self._chain()
 
         # The delivered, the best and the online actor fly the same evaluation starts.
@@ -535,6 +540,8 @@ class Trainer:
         online = None  # the latest weights, beside the delivered target or average actor
         if self.tcfg.deliver != "actor":
             online = self._evaluate_weights(self.agent.actor.state_dict(), chain)
+        wall_s = self.wall_s + time.perf_counter() - t0[0]
+        cpu_s = self.cpu_s + time.process_time() - t0[1]
         summary = {
             "mission": self.base.name,
             "arm": self.arm,
@@ -564,8 +571,8 @@ class Trainer:
             # Go-to-goal through the final chain (goto_through_chain): below 1, the chain itself
             # keeps some evaluation starts from their goals.
             "goto_through_chain": self.goto_rate,
-            "wall_s": self.wall_s,
-            "cpu_s": self.cpu_s,
+            "wall_s": wall_s,
+            "cpu_s": cpu_s,
         }
         write_json_atomic(self.out_dir / "summary.json", summary)
         return TrainResult(self.out_dir, summary, self.episodes)

@@ -58,6 +58,7 @@ class Trainer(Protocol):
     best_score: tuple[float, float]
     average: WeightAverage | None
     goto_rate: float | None
+    goto_fit: int | None
 
 
 def save(tr: Trainer) -> None:
@@ -87,6 +88,7 @@ def save(tr: Trainer) -> None:
             "best_score": list(tr.best_score),
             "n_evals": len(tr.evals),
             "goto_rate": tr.goto_rate,
+            "goto_fit": tr.goto_fit,
             "window_states": None
             if tr.window is None or not len(tr.window)
             else torch.from_numpy(tr.window.states.copy()),
@@ -131,6 +133,7 @@ def load(tr: Trainer) -> None:
         tr.average = WeightAverage(tr.agent.actor, tr.tcfg.average_updates)
         tr.average.load_state_dict(d["actor_average"])
     tr.goto_rate = d.get("goto_rate")
+    tr.goto_fit = d.get("goto_fit")  # None where the checkpoint lacks it: measured at the end
     tr.best_score = tuple(d.get("best_score", (-1.0, -float("inf"))))  # type: ignore[assignment]
     if d.get("window_states") is not None:
         tr.window_init = (d["window_states"].numpy(), d["window_actions"].numpy())

@@ -350,6 +350,25 @@ def test_no_cbf_refit_follows_the_last_batch(tmp_path):
     assert t2.run(episodes=10, resume=True).summary["cbf_refits"] == 4
 
 
+def test_go_to_goal_is_checked_through_the_first_chain_and_the_final_one(tmp_path):
+    # Three batches, refits after the first two: the check runs on fit 1 (the start) and on fit
+    # 3 (the end, for the summary), not after each refit.
+    t = Trainer(tiny_mission(), "cbf", 0, tmp_path / "t")
+    checked = []
+    measure = t.goto_through_chain
+
+    def logged(chain):
+        checked.append((t.refits, measure(chain)))
+        return checked[-1][1]
+
+    t.goto_through_chain = logged
+    s = t.run(episodes=6).summary
+    assert [fit for fit, _ in checked] == [1, 3]
+    assert s["goto_through_chain"] == checked[-1][1] == measure(t._chain())
+    # The summary's time counts the final evaluations and this check; the checkpoint's does not.
+    assert s["cpu_s"] > t.cpu_s > 0.0
+
+
 def _zeroed(module):
     for p in module.parameters():
         p.data.zero_()  # in place: the flat buffers of the fast learner stay shared
