@@ -58,7 +58,8 @@ def obstacle_distances(state: np.ndarray, centres: np.ndarray) -> np.ndarray:
     pos = np.asarray(state)
     dx = pos[..., :, None, 0] - centres[:, 0]
     dy = pos[..., :, None, 1] - centres[:, 1]
-    # np.linalg.norm's arithmetic over (dx, dy): the same numbers in a third to half the time.
+    # np.linalg.norm's arithmetic over (dx, dy): the same numbers, in 0.33-0.72x its time
+    # (bench/bench_margins.py).
     return np.sqrt(dx * dx + dy * dy)
 
 
