@@ -384,9 +384,9 @@ def test_protected_rows_are_kept_and_weighted_as_demonstrations():
 @pytest.mark.slow  # compiling costs 15-35 s here; .ci/run runs it
 @pytest.mark.parametrize("bc, preact", [(0.0, 0.0), (0.4, 0.1)])
 def test_compiled_update_equals_the_eager_update(bc, preact):
-    """td3.compile traces the same arithmetic: five updates agree with the eager path, each
+    """td3.compile traces the same arithmetic: nine updates agree with the eager path, each
     through the graph of its kind (actor step or not, n-step discount or not, the layout of the
-    batch's tensors)."""
+    batch's tensors), the first of a kind through dynamo and the later ones called directly."""
     cfg = dataclasses.replace(
         TD3Config(),
         hidden=(16, 16),
@@ -395,15 +395,16 @@ def test_compiled_update_equals_the_eager_update(bc, preact):
         intervention_bc=bc,
         actor_preact_penalty=preact,
     )
+    torch._dynamo.reset()  # graphs compiled for another learner stay behind dynamo
     compiled = TD3(5, 4, dataclasses.replace(cfg, compile=True), seed=5)
     eager = TD3(5, 4, cfg, seed=5)
-    for k in range(5):
+    for k in range(9):  # the kinds of updates 0-3 again in 5-8, update 4's again in 8
         b = tiny_batch(10 + k, n=32, obs=5, act=4)
         b = b._replace(executed=b.action.flip(0), bc_weight=bc * (torch.arange(32) % 2).float())
         b = b if bc else b._replace(executed=None, bc_weight=None)
-        if k in (1, 2):  # n-step transitions (td3.n_step): gamma^k in the target
+        if k in (1, 2, 7):  # n-step transitions (td3.n_step): gamma^k in the target
             b = b._replace(steps=(torch.arange(32) % 5 + 1).float())
-        if k == 4:  # the first update's kind with strided observations (replay's column views)
+        if k in (4, 8):  # the first update's kind with strided observations (replay's views)
             wide = torch.cat([b.obs, b.next_obs], dim=1)
             b = b._replace(obs=wide[:, :5], next_obs=wide[:, 5:])
         torch.manual_seed(k)
@@ -413,8 +414,9 @@ def test_compiled_update_equals_the_eager_update(bc, preact):
         assert m1.keys() == m2.keys()
         for key in m1:
             assert m1[key] == pytest.approx(m2[key], rel=1e-5, abs=1e-7)
-    assert compiled.n_updates == eager.n_updates == 5
-    assert compiled.actor_opt.t == eager.actor_opt.t == 2
+    assert compiled.n_updates == eager.n_updates == 9
+    assert compiled.actor_opt.t == eager.actor_opt.t == 4
+    assert len(compiled._graphs) == 5  # each kind's graph, called directly after its first
     for a, b in (
         (compiled._actor_flat, eager._actor_flat),
         (compiled._critic_flat, eager._critic_flat),

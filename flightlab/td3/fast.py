@@ -22,6 +22,7 @@ Example::
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
 from torch import nn
@@ -157,11 +158,16 @@ class TD3(ReferenceTD3):
         self._actor_shapes = [p.shape for p in self.actor.parameters()]
         self._critic_shapes = [p.shape for p in self.critic.parameters()]
         self._step = None
+        #: Each kind of update's compiled graph with the names of its inputs, by
+        #: :func:`_kind` (filled by :meth:`_keep_graph`).
+        self._graphs: dict[tuple, tuple[Callable, tuple[str, ...]]] = {}
         if cfg.compile:
             # The same arithmetic as the eager update (tested close), traced from the flat
             # buffers so that inductor fuses the ~100 small operations into a few kernels; one
             # graph per kind of update (critic only, critic and actor).
-            self._step = torch.compile(self._traced_update, fullgraph=True, dynamic=False)
+            self._step = torch.compile(
+                self._traced_update, fullgraph=True, dynamic=False, backend=_inductor
+            )
 
     def target(self, batch: Batch) -> torch.Tensor:
         """:meth:`ReferenceTD3.target`, the target actor without module dispatch."""
@@ -221,25 +227,66 @@ class TD3(ReferenceTD3):
         with_actor = self.n_updates % cfg.policy_delay == 0
         critic_sizes = self.critic_opt.next_step_sizes()
         bc = with_actor and batch.bc_weight is not None
-        figures = self._step(
-            batch.obs,
-            batch.action,
-            batch.reward,
-            batch.next_obs,
-            batch.terminated,
-            batch.steps,
-            torch.randn_like(batch.action),
-            critic_sizes,
-            self.actor_opt.next_step_sizes() if with_actor else critic_sizes,
-            batch.executed if bc else None,
-            batch.bc_weight if bc else None,
-            with_actor,
-        )
+        inputs = {
+            "obs": batch.obs,
+            "action": batch.action,
+            "reward": batch.reward,
+            "next_obs": batch.next_obs,
+            "terminated": batch.terminated,
+            "steps": batch.steps,
+            "noise": torch.randn_like(batch.action),
+            "critic_sizes": critic_sizes,
+            "actor_sizes": self.actor_opt.next_step_sizes() if with_actor else critic_sizes,
+            "executed": batch.executed if bc else None,
+            "bc_weight": batch.bc_weight if bc else None,
+        }
+        kind = _kind(inputs, with_actor)
+        graph = self._graphs.get(kind)
+        if graph is not None:
+            state = self._state_tensors()
+            fn, names = graph
+            figures = fn(*[state[n] if n in state else inputs[n] for n in names])[0]
+        else:
+            _last_compiled.clear()
+            figures = self._step(**inputs, with_actor=with_actor)
+            self._keep_graph(kind, inputs)
         qf1_loss, qf2_loss, q1, actor_loss = figures.tolist()  # one conversion for all four
         metrics = {"losses/qf1_loss": qf1_loss, "losses/qf2_loss": qf2_loss, "values/qf1": q1}
         if with_actor:
             metrics["losses/actor_loss"] = actor_loss
         return metrics
+
+    def _keep_graph(self, kind: tuple, inputs: dict[str, torch.Tensor | None]) -> None:
+        """After a call through dynamo that compiled a graph: keep it for ``kind``, with the
+        names of its inputs, so the next updates of that kind call it directly.
+
+        Dynamo's frame evaluation, guards and wrappers took about 70 us of a 900 us update at
+        (64, 64) on this core; :func:`_kind` keys the graphs on what those guards check of the
+        tensors that change between calls (shapes, strides, dtypes, which are None) and on the
+        kind of update. A graph whose inputs are not all among ``inputs`` and the learner's
+        buffers, or that returns more than the figures, stays behind dynamo, and so does a kind
+        whose graph another learner of this process compiled (dynamo shares it)."""
+        if not _last_compiled:
+            return
+        fn, ids, n_outputs = _last_compiled.pop()
+        by_id = {id(v): k for k, v in (inputs | self._state_tensors()).items() if v is not None}
+        names = [by_id.get(i) for i in ids]
+        if n_outputs == 1 and None not in names:
+            self._graphs[kind] = (fn, tuple(names))
+
+    def _state_tensors(self) -> dict[str, torch.Tensor]:
+        """The buffers :meth:`_traced_update` reads and writes, by the names of
+        :meth:`_keep_graph`."""
+        return {
+            "_actor_flat": self._actor_flat,
+            "_critic_flat": self._critic_flat,
+            "_actor_target_flat": self._actor_target_flat,
+            "_critic_target_flat": self._critic_target_flat,
+            "actor_opt.m": self.actor_opt.m,
+            "actor_opt.v": self.actor_opt.v,
+            "critic_opt.m": self.critic_opt.m,
+            "critic_opt.v": self.critic_opt.v,
+        }
 
     def _traced_update(
         self,
@@ -324,6 +371,30 @@ class TD3(ReferenceTD3):
         tau = self.cfg.tau
         self._actor_target_flat.lerp_(self._actor_flat, tau)
         self._critic_target_flat.lerp_(self._critic_flat, tau)
+
+
+#: What :func:`_inductor` compiled last: ``(graph, ids of its example inputs, outputs)``.
+_last_compiled: list[tuple[Callable, list[int], int]] = []
+
+
+def _inductor(gm: torch.fx.GraphModule, example_inputs: list) -> Callable:
+    """The inductor backend as ``torch.compile``'s default runs it, keeping the graph it compiled
+    and the identities of its inputs for :meth:`TD3._keep_graph` (one function for every
+    learner, so that dynamo shares the graphs between them as it does for its own backend)."""
+    from torch._inductor.compile_fx import compile_fx
+
+    compiled = compile_fx(gm, example_inputs)
+    outputs = gm.graph.output_node().args[0]
+    _last_compiled[:] = [(compiled, [id(x) for x in example_inputs], len(outputs))]
+    return compiled
+
+
+def _kind(inputs: dict[str, torch.Tensor | None], with_actor: bool) -> tuple:
+    """What selects a compiled graph of :meth:`TD3._traced_update`: whether the actor steps, and
+    the shape, strides and dtype of each input (or that it is None)."""
+    return (with_actor,) + tuple(
+        None if t is None else (t.shape, t.stride(), t.dtype) for t in inputs.values()
+    )
 
 
 def _split(flat: torch.Tensor, shapes: list[torch.Size]) -> list[torch.Tensor]:
