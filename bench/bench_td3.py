@@ -79,7 +79,8 @@ def gemm(batch: int, width: int, pairs: int = 1):
 
 
 def ours(n_obs, n_act, cfg):
-    """A TD3 of ours on a filled buffer: returns (one round -> updates/s, warm-up s)."""
+    """A TD3 of ours on a filled buffer: returns (one round -> updates/s, warm-up s); the
+    round's ``agent`` is the learner it updates."""
     t0 = time.perf_counter()
     agent = TD3(n_obs, n_act, cfg)
     buf = ReplayBuffer(20000, n_obs, n_act)
@@ -103,6 +104,7 @@ def ours(n_obs, n_act, cfg):
             agent.update(buf.sample(cfg.batch_size, rng))
         return ROUND_UPDATES / (time.perf_counter() - t)
 
+    round_.agent = agent
     return round_, warm_s
 
 

@@ -161,6 +161,10 @@ class TD3(ReferenceTD3):
         #: Each kind of update's compiled graph with the names of its inputs, by
         #: :func:`_kind` (filled by :meth:`_keep_graph`).
         self._graphs: dict[tuple, tuple[Callable, tuple[str, ...]]] = {}
+        #: Whether :meth:`update` calls a kind's compiled graph directly once dynamo has
+        #: compiled it (False: through dynamo every time, the same arithmetic;
+        #: ``bench/bench_dispatch.py`` compares the two).
+        self.direct_calls = True
         if cfg.compile:
             # The same arithmetic as the eager update (tested close), traced from the flat
             # buffers so that inductor fuses the ~100 small operations into a few kernels; one
@@ -241,7 +245,7 @@ class TD3(ReferenceTD3):
             "bc_weight": batch.bc_weight if bc else None,
         }
         kind = _kind(inputs, with_actor)
-        graph = self._graphs.get(kind)
+        graph = self._graphs.get(kind) if self.direct_calls else None
         if graph is not None:
             state = self._state_tensors()
             fn, names = graph
