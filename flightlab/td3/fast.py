@@ -10,7 +10,8 @@ these network sizes:
   target update are a few operations on it, and the gradients are written straight into flat
   buffers too;
 - with ``td3.compile`` the whole update is traced from the flat buffers by ``torch.compile``,
-  which fuses its ~100 small operations into a few kernels.
+  which fuses its ~100 small operations into a few kernels; once a kind of update is compiled,
+  its graph is called directly, without dynamo's per-call frame evaluation and guards.
 
 Example::
 
