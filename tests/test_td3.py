@@ -180,8 +180,16 @@ def test_buffer_round_trip_and_ring():
     assert len(buf) == 5 and set(buf.reward.tolist()) == {2.0, 3.0, 4.0, 5.0, 6.0}
     other = ReplayBuffer(5, 2, 1)
     other.load_state_dict(buf.state_dict())
-    np.testing.assert_array_equal(other.obs, buf.obs)
+    for field in ReplayBuffer._FIELDS:
+        np.testing.assert_array_equal(getattr(other, field), getattr(buf, field))
     assert other.pos == buf.pos and other.full
+    # An older checkpoint's per-field arrays load into the same rows.
+    fields = {k: torch.from_numpy(getattr(buf, k).copy()) for k in ReplayBuffer._FIELDS}
+    older = ReplayBuffer(5, 2, 1)
+    older.load_state_dict(fields | {"pos": buf.pos, "full": True})
+    np.testing.assert_array_equal(older._rows, buf._rows)
+    with pytest.raises(ValueError, match="does not fit"):  # another layout of the fields
+        ReplayBuffer(5, 3, 1).load_state_dict(buf.state_dict())
 
 
 def test_action_maps_are_inverse():

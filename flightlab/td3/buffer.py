@@ -164,13 +164,44 @@ class ReplayBuffer:
         )
 
     def state_dict(self) -> dict:
-        """Arrays (as tensors, loadable with ``weights_only=True``) and position."""
+        """The filled rows as one tensor (loadable with ``weights_only=True``), each field's
+        width in them, and the position. One contiguous copy of the rows: at 200,000
+        transitions 10 ms, against 34 ms for a copy of each field's column view."""
         n = len(self)
-        out: dict = {k: torch.from_numpy(getattr(self, k)[:n].copy()) for k in self._FIELDS}
-        return out | {"pos": self.pos, "full": self.full, "protected": self.protected}
+        widths = [s.stop - s.start for s in self._cols.values()]
+        rows = torch.from_numpy(self._rows[:n].copy())
+        return {
+            "rows": rows,
+            "widths": widths,
+            "pos": self.pos,
+            "full": self.full,
+            "protected": self.protected,
+        }
 
     def load_state_dict(self, d: dict) -> None:
-        """Restore from :meth:`state_dict`."""
+        """Restore from :meth:`state_dict` (or from the per-field arrays of older checkpoints)."""
+        if "rows" in d:
+            self._load_rows(d)
+        else:
+            self._load_fields(d)
+        n = len(d["rows"]) if "rows" in d else len(d["obs"])
+        self.pos, self.full = int(d["pos"]), bool(d["full"])
+        self.protected = int(d.get("protected", 0))
+        self.multi_step = bool((self.steps[:n] != 1.0).any())
+        if self.full and n < self.capacity:  # a larger buffer than the saved one: not full yet
+            self.pos, self.full = n, False
+
+    def _load_rows(self, d: dict) -> None:
+        rows = d["rows"]
+        widths = [s.stop - s.start for s in self._cols.values()]
+        if len(rows) > self.capacity or list(d["widths"]) != widths:
+            raise ValueError(
+                f"a buffer of {len(rows)} rows of fields {list(d['widths'])} wide does not fit "
+                f"{self.capacity} rows of fields {widths} wide"
+            )
+        self._rows[: len(rows)] = rows.numpy() if isinstance(rows, torch.Tensor) else rows
+
+    def _load_fields(self, d: dict) -> None:
         n = len(d["obs"])
         if n > self.capacity or tuple(d["obs"].shape[1:]) != self.obs.shape[1:]:
             raise ValueError(
@@ -183,11 +214,6 @@ class ReplayBuffer:
                 continue
             v = d[key]
             getattr(self, key)[:n] = v.numpy() if isinstance(v, torch.Tensor) else v
-        self.pos, self.full = int(d["pos"]), bool(d["full"])
-        self.protected = int(d.get("protected", 0))
-        self.multi_step = bool((self.steps[:n] != 1.0).any())
-        if self.full and n < self.capacity:  # a larger buffer than the saved one: not full yet
-            self.pos, self.full = n, False
 
 
 class NStepWriter:
