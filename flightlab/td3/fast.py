@@ -267,8 +267,8 @@ class TD3(ReferenceTD3):
 
         Dynamo's frame evaluation, guards and wrappers took about 70 us of a 900 us update at
         (64, 64) on this core; :func:`_kind` keys the graphs on what those guards check of the
-        tensors that change between calls (shapes, strides, dtypes, which are None) and on the
-        kind of update. A graph whose inputs are not all among ``inputs`` and the learner's
+        tensors that change between calls (shapes, strides, dtypes, which are None, ...) and on
+        the kind of update. A graph whose inputs are not all among ``inputs`` and the learner's
         buffers, or that returns more than the figures, stays behind dynamo, and so does a kind
         whose graph another learner of this process compiled (dynamo shares it)."""
         if not _last_compiled:
@@ -396,9 +396,11 @@ def _inductor(gm: torch.fx.GraphModule, example_inputs: list) -> Callable:
 
 def _kind(inputs: dict[str, torch.Tensor | None], with_actor: bool) -> tuple:
     """What selects a compiled graph of :meth:`TD3._traced_update`: whether the actor steps, and
-    the shape, strides and dtype of each input (or that it is None)."""
+    what dynamo's tensor guards check of each input (shape, strides, dtype, device, whether it
+    requires grad), or that it is None."""
     return (with_actor,) + tuple(
-        None if t is None else (t.shape, t.stride(), t.dtype) for t in inputs.values()
+        None if t is None else (t.shape, t.stride(), t.dtype, t.device, t.requires_grad)
+        for t in inputs.values()
     )
 
 
