@@ -65,11 +65,12 @@ class ReplayBuffer:
 
     def __init__(self, capacity: int, obs_dim: int, act_dim: int) -> None:
         self.capacity = int(capacity)
-        widths = (obs_dim, obs_dim, act_dim, act_dim, 1, 1, 1)
-        self._rows = np.zeros((capacity, sum(widths)), np.float32)
+        #: Each field's width in a row, in ``_FIELDS`` order (a checkpoint's layout).
+        self._widths = [obs_dim, obs_dim, act_dim, act_dim, 1, 1, 1]
+        self._rows = np.zeros((capacity, sum(self._widths)), np.float32)
         self._cols: dict[str, slice] = {}
         start = 0
-        for name, w in zip(self._FIELDS, widths):
+        for name, w in zip(self._FIELDS, self._widths):
             self._cols[name] = slice(start, start + w)
             start += w
         #: Each field's columns: an index for the scalar fields, a slice for the vectors.
@@ -167,12 +168,10 @@ class ReplayBuffer:
         """The filled rows as one tensor (loadable with ``weights_only=True``), each field's
         width in them, and the position. One contiguous copy of the rows: at 200,000
         transitions 10 ms, against 34 ms for a copy of each field's column view."""
-        n = len(self)
-        widths = [s.stop - s.start for s in self._cols.values()]
-        rows = torch.from_numpy(self._rows[:n].copy())
+        rows = torch.from_numpy(self._rows[: len(self)].copy())
         return {
             "rows": rows,
-            "widths": widths,
+            "widths": list(self._widths),
             "pos": self.pos,
             "full": self.full,
             "protected": self.protected,
@@ -180,28 +179,26 @@ class ReplayBuffer:
 
     def load_state_dict(self, d: dict) -> None:
         """Restore from :meth:`state_dict` (or from the per-field arrays of older checkpoints)."""
-        if "rows" in d:
-            self._load_rows(d)
-        else:
-            self._load_fields(d)
-        n = len(d["rows"]) if "rows" in d else len(d["obs"])
+        n = self._load_rows(d) if "rows" in d else self._load_fields(d)
         self.pos, self.full = int(d["pos"]), bool(d["full"])
         self.protected = int(d.get("protected", 0))
         self.multi_step = bool((self.steps[:n] != 1.0).any())
         if self.full and n < self.capacity:  # a larger buffer than the saved one: not full yet
             self.pos, self.full = n, False
 
-    def _load_rows(self, d: dict) -> None:
+    def _load_rows(self, d: dict) -> int:
+        """The rows of :meth:`state_dict`; returns how many."""
         rows = d["rows"]
-        widths = [s.stop - s.start for s in self._cols.values()]
-        if len(rows) > self.capacity or list(d["widths"]) != widths:
+        if len(rows) > self.capacity or list(d["widths"]) != self._widths:
             raise ValueError(
                 f"a buffer of {len(rows)} rows of fields {list(d['widths'])} wide does not fit "
-                f"{self.capacity} rows of fields {widths} wide"
+                f"{self.capacity} rows of fields {self._widths} wide"
             )
         self._rows[: len(rows)] = rows.numpy() if isinstance(rows, torch.Tensor) else rows
+        return len(rows)
 
-    def _load_fields(self, d: dict) -> None:
+    def _load_fields(self, d: dict) -> int:
+        """The per-field arrays of older checkpoints; returns how many rows."""
         n = len(d["obs"])
         if n > self.capacity or tuple(d["obs"].shape[1:]) != self.obs.shape[1:]:
             raise ValueError(
@@ -214,6 +211,7 @@ class ReplayBuffer:
                 continue
             v = d[key]
             getattr(self, key)[:n] = v.numpy() if isinstance(v, torch.Tensor) else v
+        return n
 
 
 class NStepWriter:

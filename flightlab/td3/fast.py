@@ -248,9 +248,9 @@ class TD3(ReferenceTD3):
         kind = _kind(inputs, with_actor)
         graph = self._graphs.get(kind) if self.direct_calls else None
         if graph is not None:
-            state = self._state_tensors()
             fn, names = graph
-            figures = fn(*[state[n] if n in state else inputs[n] for n in names])[0]
+            named = inputs | self._state_tensors()
+            figures = fn(*[named[n] for n in names])[0]
         else:
             _last_compiled.clear()
             figures = self._step(**inputs, with_actor=with_actor)
