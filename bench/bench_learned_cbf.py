@@ -30,7 +30,14 @@ from safety.barriers import LookaheadBarriers
 from safety.cbf import CbfQpFilter
 from safety.learned import LearnedBarriers
 from safety.learned_checkpoint import load_checkpoint
-from safety.learned_fit import BarrierNet, FitChunks, build_sets, hinge_terms, total_loss
+from safety.learned_fit import (
+    BarrierNet,
+    FitChunks,
+    TorchClassK,
+    build_sets,
+    hinge_terms,
+    total_loss,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -67,8 +74,7 @@ def epoch_times(mission, z, zdot, rounds=5, epochs=10, init=None):
         net.load_numpy(init)
     chunks = FitChunks(sets)
 
-    def alpha(h):
-        return 2.0 * h
+    alpha = TorchClassK("linear", 2.0)
 
     def reference():
         net.zero_grad()

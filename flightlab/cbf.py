@@ -37,7 +37,7 @@ from safety.chain import check_compatible
 from safety.learned import PairData, expert_pairs
 from safety.learned_aggregate import RuntimeWindow, select_runtime_pairs
 from safety.learned_checkpoint import Checkpoint, save_checkpoint
-from safety.learned_fit import Fit, fit_barrier
+from safety.learned_fit import Fit, TorchClassK, fit_barrier
 from safety.learned_report import validity_report
 
 
@@ -48,10 +48,6 @@ def mission_alpha(mission: Mission) -> tuple[str, float]:
             return layer.alpha, layer.alpha_gain
     default = CbfLayer()
     return default.alpha, default.alpha_gain
-
-
-def _alpha_torch(kind: str, gain: float):  # noqa: ANN202
-    return (lambda h: gain * h) if kind == "linear" else (lambda h: gain * h**3)
 
 
 @dataclass
@@ -103,7 +99,7 @@ def fit_from_demos(mission: Mission, demos: Demos) -> CbfResult:
     alpha = mission_alpha(mission)
     held = split_holdout(demos, cfg.holdout)
     dem = expert_pairs(demos.states[~held], demos.actions[~held], cfg.lookahead_m)
-    fit = fit_barrier(dem.z, dem.zdot, cfg, _alpha_torch(*alpha))
+    fit = fit_barrier(dem.z, dem.zdot, cfg, TorchClassK(*alpha))
     empty = PairData(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0, int))
     report = _report(fit, mission, alpha, demos.states[held], demos.states[~held])
     refits = [{"fit": 0, "pairs_dem": len(dem.z), "pairs_rl": 0, "fit_s": fit.fit_s}]
@@ -122,7 +118,7 @@ def _report(
         mission.actions,
         cfg,
         class_k(*alpha),
-        _alpha_torch(*alpha),
+        TorchClassK(*alpha),
         held,
         train,
         seed=cfg.seed,
@@ -168,7 +164,7 @@ def refit(ckpt: Checkpoint, mission: Mission, states: np.ndarray, actions: np.nd
     z = np.concatenate([ckpt.dem.z, rl.z])
     zdot = np.concatenate([ckpt.dem.zdot, rl.zdot])
     fit = fit_barrier(
-        z, zdot, cfg, _alpha_torch(*alpha), init=ckpt.model_numpy(), epochs=cfg.refit_epochs
+        z, zdot, cfg, TorchClassK(*alpha), init=ckpt.model_numpy(), epochs=cfg.refit_epochs
     )
     report = _report(fit, mission, alpha, ckpt.heldout_states, ckpt.train_states)
     entry = {

@@ -22,14 +22,15 @@ Whether the fit meets the paper's sufficient conditions is ``safety/learned_repo
 
 **Gradient.** :func:`hinge_terms` is the loss by autograd (dh/dz by a backward pass, then a
 second backward through it): the reference. The fit itself takes the gradient from
-:class:`FitChunks`, written out: dh/dz . zdot in forward mode beside h, one backward pass by
-hand over the points whose hinge is active, in chunks that stay in cache (tested equal to the
-reference's gradient).
+:class:`FitChunks`, written out: dh/dz . zdot in forward mode beside h, the hinges' adjoints
+by :func:`hinge_adjoints` (autograd's float32 operations, bit for bit, without its graph), one
+backward pass by hand over the points whose hinge is active, in chunks that stay in cache
+(tested equal to the reference's gradient).
 
 Example::
 
     data = expert_pairs(demos.states, demos.actions, cfg.lookahead_m)
-    fit = fit_barrier(data.z, data.zdot, cfg, alpha=class_k("linear", 2.0))
+    fit = fit_barrier(data.z, data.zdot, cfg, alpha=TorchClassK("linear", 2.0))
     barrier = LearnedBarriers(mission.zone, fit.model_numpy(), cfg.lookahead_m)
 """
 
@@ -178,6 +179,45 @@ def build_sets(
 # -- the loss ------------------------------------------------------------------------------------
 
 
+@dataclass(frozen=True)
+class TorchClassK:
+    """The extended class-K function alpha of the fit, on float32 tensors, with the
+    vector-Jacobian product that :class:`FitChunks`' written-out gradient needs
+    (:func:`safety.cbf.class_k` is the filter's, on numpy arrays)."""
+
+    kind: str  # "linear": gain h; "cubic": gain h^3
+    gain: float
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("linear", "cubic"):
+            raise ValueError(f"unknown class-K function {self.kind!r}; known: linear, cubic")
+
+    def __call__(self, h: torch.Tensor) -> torch.Tensor:
+        return self.gain * h if self.kind == "linear" else self.gain * h**3
+
+    def vjp(self, h: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+        """``g alpha'(h)`` by the float32 operations of autograd's backward through
+        :meth:`__call__` (the product's, then the power's ``g (3 h^2)``)."""
+        g = g * self.gain
+        return g if self.kind == "linear" else g * (3.0 * h.pow(2.0))
+
+
+def _hinges(
+    h_e: torch.Tensor,
+    hdot: torch.Tensor,
+    h_l: torch.Tensor,
+    safe: torch.Tensor,
+    cfg: LearnedCbf,
+    alpha: Callable[[torch.Tensor], torch.Tensor],
+) -> tuple[torch.Tensor | None, torch.Tensor | None, torch.Tensor | None]:
+    """The hinges per point of T_s, T_u and T_e (None for a term without points)."""
+    return (
+        torch.relu(cfg.gamma_safe - h_e[safe]) if bool(safe.any()) else None,
+        torch.relu(cfg.gamma_unsafe + h_l) if len(h_l) else None,
+        torch.relu(cfg.gamma_exp - (hdot + alpha(h_e))) if len(h_e) else None,
+    )
+
+
 def hinge_values(
     h_e: torch.Tensor,
     hdot: torch.Tensor,
@@ -190,11 +230,45 @@ def hinge_values(
     dh/dz . zdot there, and h at the layer samples ``h_l``; ``safe`` marks X_bar_safe in the
     expert features (a subset of them: h there is ``h_e``'s)."""
     zero = torch.zeros(())
+    hinges = _hinges(h_e, hdot, h_l, safe, cfg, alpha)
     return {
-        "T_s": torch.relu(cfg.gamma_safe - h_e[safe]).mean() if bool(safe.any()) else zero,
-        "T_u": torch.relu(cfg.gamma_unsafe + h_l).mean() if len(h_l) else zero,
-        "T_e": torch.relu(cfg.gamma_exp - (hdot + alpha(h_e))).mean() if len(h_e) else zero,
+        k: zero if r is None else r.mean()
+        for k, r in zip(("T_s", "T_u", "T_e"), hinges, strict=True)
     }
+
+
+def hinge_adjoints(
+    h_e: torch.Tensor,
+    hdot: torch.Tensor,
+    h_l: torch.Tensor,
+    safe: torch.Tensor,
+    cfg: LearnedCbf,
+    alpha: TorchClassK,
+    weights: tuple[float, float, float],
+) -> tuple[dict[str, torch.Tensor], tuple[torch.Tensor | None, ...]]:
+    """:func:`hinge_values`, and the gradient of ``w_s T_s + w_u T_u + w_e T_e`` (``weights``)
+    in ``h_e``, ``hdot`` and ``h_l`` (None where no term holds them): the float32 operations of
+    autograd's backward pass through :func:`hinge_values`, without building its graph."""
+    r_s, r_u, r_e = _hinges(h_e, hdot, h_l, safe, cfg, alpha)
+    zero, one = torch.zeros(()), torch.ones(())
+    terms = {
+        k: zero if r is None else r.mean()
+        for k, r in zip(("T_s", "T_u", "T_e"), (r_s, r_u, r_e), strict=True)
+    }
+
+    def of_hinge(r: torch.Tensor, w: float) -> torch.Tensor:
+        # d (w mean(relu(x))) / dx: the product's, the mean's and the relu's backward
+        return torch.ops.aten.threshold_backward((one * w).expand(len(r)) / len(r), r, 0)
+
+    g_l = None if r_u is None else of_hinge(r_u, weights[1])
+    g_e = g_d = None
+    if r_e is not None:
+        g_d = -of_hinge(r_e, weights[2])  # through gamma_exp - (hdot + alpha(h_e))
+        g_e = alpha.vjp(h_e, g_d)
+        if r_s is not None:  # through gamma_safe - h_e[safe]
+            g_s = torch.zeros_like(h_e).index_put_((safe,), -of_hinge(r_s, weights[0]), True)
+            g_e = g_s + g_e
+    return terms, (g_e, g_d, g_l)
 
 
 def hinge_terms(
@@ -377,7 +451,7 @@ class FitChunks:
 
     @torch.no_grad()
     def backward(
-        self, net: BarrierNet, cfg: LearnedCbf, alpha: Callable[[torch.Tensor], torch.Tensor]
+        self, net: BarrierNet, cfg: LearnedCbf, alpha: TorchClassK
     ) -> dict[str, torch.Tensor]:
         """Set ``net``'s ``.grad`` to the gradient of :func:`total_loss` over the whole sets;
         returns the whole sets' terms and ``loss``."""
@@ -389,18 +463,13 @@ class FitChunks:
         for part, w_s, w_u, w_e in self.parts:
             h_e, hdot, _ = _barrier_forward(net, part.z_exp, part.zdot_exp)
             h_l, _, _ = _barrier_forward(net, part.z_layer, None)
-            # The hinges by autograd on the per-point values (cheap), the network by hand.
-            leaves = [v.detach().requires_grad_(True) for v in (h_e, hdot, h_l)]
-            with torch.enable_grad():
-                terms = hinge_values(*leaves, part.safe_mask, cfg, alpha)
-                head = (
-                    cfg.lambda_s * w_s * terms["T_s"]
-                    + cfg.lambda_u * w_u * terms["T_u"]
-                    + cfg.lambda_e * w_e * terms["T_e"]
-                )
-                if not head.requires_grad:  # a chunk without points
-                    continue
-                g_e, g_d, g_l = torch.autograd.grad(head, leaves, allow_unused=True)
+            # The hinges' adjoints on the per-point values, then the network's by hand.
+            weights = (cfg.lambda_s * w_s, cfg.lambda_u * w_u, cfg.lambda_e * w_e)
+            terms, (g_e, g_d, g_l) = hinge_adjoints(
+                h_e, hdot, h_l, part.safe_mask, cfg, alpha, weights
+            )
+            if g_e is None and g_l is None:  # a chunk without points
+                continue
             for k, w in (("T_s", w_s), ("T_u", w_u), ("T_e", w_e)):
                 total[k] += w * float(terms[k])
             if len(h_e):
@@ -458,7 +527,7 @@ def fit_barrier(
     z_exp: np.ndarray,
     zdot_exp: np.ndarray,
     cfg: LearnedCbf,
-    alpha: Callable,
+    alpha: TorchClassK,
     *,
     init: NumpyBarrier | None = None,
     epochs: int | None = None,

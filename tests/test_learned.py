@@ -30,10 +30,13 @@ from safety.learned_fit import (
     BarrierNet,
     FitChunks,
     Sets,
+    TorchClassK,
     _grid_thin,
     build_sets,
     fit_barrier,
+    hinge_adjoints,
     hinge_terms,
+    hinge_values,
     sample_layer,
     total_loss,
 )
@@ -264,7 +267,7 @@ def test_toy_disk_with_single_integrator():
     cfg = dataclasses.replace(
         CFG, eps=0.1, sigma=0.4, eps_bar=0.05, feature_scale=1.5, epochs=400, gamma_exp=0.01
     )
-    fit = fit_barrier(x, u, cfg, lambda h: 2.0 * h)
+    fit = fit_barrier(x, u, cfg, TorchClassK("linear", 2.0))
     h = fit.model_numpy()
     grid = rng.uniform(-2, 2, (40000, 2))
     hv = h(grid)[0]
@@ -286,7 +289,7 @@ def small_checkpoint(path, m):
     actions = rng.uniform(m.actions.low, m.actions.high, (40, m.n_agents, 2))
     cfg = dataclasses.replace(m.learned_cbf, hidden=(8,), epochs=5)
     dem = expert_pairs(states, actions, cfg.lookahead_m)
-    fit = fit_barrier(dem.z, dem.zdot, cfg, lambda h: 2.0 * h)
+    fit = fit_barrier(dem.z, dem.zdot, cfg, TorchClassK("linear", 2.0))
     save_checkpoint(
         str(path),
         fit.model_numpy(),
@@ -484,9 +487,7 @@ def test_the_chunked_loss_has_the_whole_sets_loss_and_gradient(
         torch.manual_seed(0)
         net = BarrierNet(2, hidden, 1.5, symmetric=symmetric)
 
-    def alpha(h):
-        return 2.0 * h**3 if cubic else 2.0 * h
-
+    alpha = TorchClassK("cubic" if cubic else "linear", 2.0)
     if partly_off:
         shift = _between(_hinge_inputs(net, sets)[2]) + 0.05
         with torch.no_grad():
@@ -515,3 +516,34 @@ def test_the_chunked_loss_has_the_whole_sets_loss_and_gradient(
     for p, w in zip(net.parameters(), want, strict=True):
         torch.testing.assert_close(p.grad, w, rtol=1e-5, atol=1e-7)
     assert all(float(t) > 0 for k, t in want_terms.items() if k != "theta2")
+
+
+@pytest.mark.parametrize("kind", ["linear", "cubic"])
+@pytest.mark.parametrize(
+    "n_exp, n_safe, n_layer", [(50, 30, 20), (50, 0, 20), (50, 50, 0), (0, 0, 9)]
+)
+def test_the_hinge_adjoints_are_autograds_bit_for_bit(kind, n_exp, n_safe, n_layer):
+    # hinge_adjoints' gradient in h_e, hdot and h_l against autograd's through hinge_values,
+    # compared as bits: the fit's steps (and so every refit of a training run) stay those of
+    # autograd's gradient. Margins at the medians leave about half of each hinge on.
+    rng = np.random.default_rng(7)
+    h_e = torch.as_tensor(rng.normal(size=n_exp), dtype=torch.float32)
+    hdot = torch.as_tensor(rng.normal(size=n_exp), dtype=torch.float32)
+    h_l = torch.as_tensor(rng.normal(size=n_layer), dtype=torch.float32)
+    safe = torch.as_tensor(rng.permutation(n_exp) < n_safe)
+    alpha = TorchClassK(kind, 1.7)
+    cfg = dataclasses.replace(CFG, gamma_safe=0.1, gamma_unsafe=0.05, gamma_exp=0.3)
+    weights = (0.37, 1.3, 2.9)
+    terms, got = hinge_adjoints(h_e, hdot, h_l, safe, cfg, alpha, weights)
+    leaves = [v.clone().requires_grad_(True) for v in (h_e, hdot, h_l)]
+    want_terms = hinge_values(*leaves, safe, cfg, alpha)
+    head = sum(w * want_terms[k] for w, k in zip(weights, ("T_s", "T_u", "T_e"), strict=True))
+    want = torch.autograd.grad(head, leaves, allow_unused=True)
+    for k in ("T_s", "T_u", "T_e"):
+        assert torch.equal(terms[k], want_terms[k].detach())
+    for g, w in zip(got, want, strict=True):
+        assert (g is None) == (w is None)
+        if g is not None:
+            assert torch.equal(g.view(torch.int32), w.view(torch.int32))
+    on = [g for g in got if g is not None and len(g)]
+    assert on and all(bool((g != 0).any()) and bool((g == 0).any()) for g in on)
