@@ -724,7 +724,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         f"  training violation ticks: {v}\n"
         f"  evaluation success of the last actor {s['final_success_rate']:.0%} (the best kept "
         f"{s['best_actor_success_rate']:.0%}); {evals}; 90% training success {reached}\n"
-        f"  run directory: {out} (checkpoint.pt, episodes.jsonl, evals.jsonl, summary.json"
+        f"  run directory: {out} (checkpoint.pt, replay-a.rows, replay-b.rows, episodes.jsonl, "
+        "evals.jsonl, summary.json"
         f"{', recording.rrd' if telemetry.path else ''})"
     )
     return errors.EXIT_OK

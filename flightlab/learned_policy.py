@@ -28,8 +28,11 @@ from flightlab.observation import obs_dim, observe
 from flightlab.td3 import Actor, InferenceActor, to_action
 from safety.learned_checkpoint import UNREADABLE_CHECKPOINT
 
-#: Format of a training ``checkpoint.pt`` (its ``format_version``).
-CHECKPOINT_VERSION = 1
+#: Format of a training ``checkpoint.pt`` (its ``format_version``): 2 keeps the replay's rows in
+#: files beside it (:class:`flightlab.train_checkpoint.ReplayFiles`), 1 held them.
+CHECKPOINT_VERSION = 2
+#: The formats read.
+CHECKPOINT_VERSIONS = (1, 2)
 
 
 def torch_save_atomic(obj: Any, path: Path) -> None:
@@ -49,7 +52,7 @@ def load_training_checkpoint(path: Path) -> dict:
         raise DataError(f"{p}: no training checkpoint here; make one with 'flightlab train'")
     try:
         d = torch.load(p, weights_only=True)
-        if not isinstance(d, dict) or d.get("format_version") != CHECKPOINT_VERSION:
+        if not isinstance(d, dict) or d.get("format_version") not in CHECKPOINT_VERSIONS:
             raise DataError(
                 f"{p}: not a flightlab training checkpoint (format "
                 f"{d.get('format_version') if isinstance(d, dict) else '?'})"

@@ -98,6 +98,7 @@ class Trainer:
         self.n_act = 2 * mission.n_agents
         self.agent = TD3(self.n_obs, self.n_act, self.cfg, seed)
         self.buffer = ReplayBuffer(self.cfg.buffer_size, self.n_obs, self.n_act)
+        self.replay = train_checkpoint.ReplayFiles(self.out_dir)
         self.rng = np.random.default_rng(seed)
         self.episodes: list[dict[str, Any]] = []
         self.total_steps = 0

@@ -2,9 +2,14 @@
 resumes from it (:meth:`Trainer.load`), or a learner starts from another run's
 (:meth:`Trainer.restore_learner`, ``flightlab train --from-runs --init``).
 
+The replay buffer's rows live beside ``checkpoint.pt`` in two files used in turn
+(:class:`ReplayFiles`): each checkpoint brings the older one up to date in place, writing only
+the rows added since that file was last written, and names it. At 200,000 transitions a
+checkpoint then writes about 2.5 MB of rows instead of 58 MB.
+
 Example::
 
-    save(trainer)            # checkpoint.pt, atomically
+    save(trainer)            # replay-a.rows or replay-b.rows, then checkpoint.pt atomically
     load(trainer)            # the same trainer, as it was at that checkpoint
 """
 
@@ -15,6 +20,7 @@ import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
+import numpy as np
 import torch
 
 from flightlab.errors import ConfigError, DataError
@@ -22,8 +28,6 @@ from flightlab.learned_policy import CHECKPOINT_VERSION, load_training_checkpoin
 from flightlab.td3.average import WeightAverage
 
 if TYPE_CHECKING:
-    import numpy as np
-
     from flightlab.mission import Mission
     from flightlab.settings.learning import TD3Config, Training
     from flightlab.td3 import TD3, ReplayBuffer
@@ -43,6 +47,7 @@ class Trainer(Protocol):
     n_act: int
     agent: TD3
     buffer: ReplayBuffer
+    replay: ReplayFiles
     rng: np.random.Generator
     episodes: list[dict[str, Any]]
     evals: list[dict[str, Any]]
@@ -61,43 +66,126 @@ class Trainer(Protocol):
     goto_fit: int | None
 
 
+class ReplayFiles:
+    """A run's replay rows on disk, in two files beside ``checkpoint.pt`` used in turn.
+
+    :meth:`write` brings the file that the checkpoint on disk does not name up to date in place
+    (the rows added since it was last written; all of them where its content is unknown) and
+    returns the buffer's state naming it; :meth:`committed` records that a checkpoint naming it
+    is on disk. A kill while a file is written leaves the other one, which the checkpoint on
+    disk names, as that checkpoint counted it."""
+
+    NAMES = ("replay-a.rows", "replay-b.rows")
+
+    def __init__(self, out_dir: Path) -> None:
+        self.out_dir = Path(out_dir)
+        #: ``ReplayBuffer.added`` when each file was last written; None: content unknown.
+        self.synced: list[int | None] = [None, None]
+        #: The file the checkpoint on disk names (None: none yet, or the rows in it).
+        self.current: int | None = None
+
+    def write(self, buffer: ReplayBuffer) -> dict:
+        """Write the other file's stale rows; the buffer's state for the checkpoint."""
+        k = 1 if self.current == 0 else 0
+        since = self.synced[k]
+        self.synced[k] = None  # until written whole
+        ranges = [(0, len(buffer))] if since is None else buffer.rows_since(since)
+        rows = buffer.storage()
+        fd = os.open(self.out_dir / self.NAMES[k], os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            if since is None:
+                os.ftruncate(fd, 0)
+            for start, stop in ranges:
+                view = memoryview(rows[start:stop]).cast("B")
+                offset = start * rows.strides[0]
+                while view:  # pwrite may write less than asked
+                    n = os.pwrite(fd, view, offset)
+                    view, offset = view[n:], offset + n
+        finally:
+            os.close(fd)
+        self.synced[k] = buffer.added
+        state = buffer.state_dict(rows=False)
+        return state | {"file": self.NAMES[k], "rows": len(buffer)}
+
+    def committed(self, state: dict) -> None:
+        """A checkpoint holding ``state`` (from :meth:`write`) is on disk."""
+        self.current = self.NAMES.index(state["file"])
+
+    def resumed(self, state: dict) -> None:
+        """The run resumed from a checkpoint with buffer ``state``: its file is current, the
+        other one's content unknown."""
+        self.synced = [None, None]
+        self.current = None
+        if "file" in state:
+            self.current = self.NAMES.index(state["file"])
+            self.synced[self.current] = int(state["added"])
+
+
+def read_replay(state: dict, run_dir: Path) -> dict:
+    """A checkpoint's buffer state with its rows read from the replay file it names (states
+    that hold their rows are returned as they are)."""
+    if "file" not in state:
+        return state
+    name = str(state["file"])
+    if name not in ReplayFiles.NAMES:
+        raise DataError(f"{run_dir / 'checkpoint.pt'}: names an unknown replay file {name!r}")
+    path, n, width = run_dir / name, int(state["rows"]), sum(int(w) for w in state["widths"])
+    rows = np.empty((n, width), np.float32)
+    try:
+        with open(path, "rb") as fh:
+            got = fh.readinto(memoryview(rows).cast("B"))
+    except FileNotFoundError:
+        got = -1
+    if got != rows.nbytes:
+        raise DataError(
+            f"{path}: {'missing' if got < 0 else f'{got} bytes'}, the checkpoint beside it "
+            f"counts {n} rows ({rows.nbytes} bytes); the run directory is incomplete"
+        )
+    return state | {"rows": rows}
+
+
 def save(tr: Trainer) -> None:
-    """Write ``checkpoint.pt`` atomically (actor, critics, targets, optimisers, replay, counters,
-    random state; the CBF lives beside it in ``cbf.pt``, also written atomically)."""
-    torch_save_atomic(
-        {
-            "format_version": CHECKPOINT_VERSION,
-            "mission": tr.base.to_data(),
-            "arm": tr.arm,
-            "seed": tr.seed,
-            "td3": tr.agent.state_dict(),
-            "buffer": tr.buffer.state_dict(),
-            "rng": tr.rng.bit_generator.state,
-            "torch_rng": torch.get_rng_state(),
-            "total_steps": tr.total_steps,
-            "batches": tr.batches,
-            "refits": tr.refits,
-            "n_episodes": len(tr.episodes),
-            "wall_s": tr.wall_s,
-            "cpu_s": tr.cpu_s,
-            "obs_dim": tr.n_obs,
-            "act_dim": tr.n_act,
-            "demo_transitions": tr.demo_transitions,
-            "best_actor": tr.best_actor,
-            "actor_average": None if tr.average is None else tr.average.state_dict(),
-            "best_score": list(tr.best_score),
-            "n_evals": len(tr.evals),
-            "goto_rate": tr.goto_rate,
-            "goto_fit": tr.goto_fit,
-            "window_states": None
-            if tr.window is None or not len(tr.window)
-            else torch.from_numpy(tr.window.states.copy()),
-            "window_actions": None
-            if tr.window is None or not len(tr.window)
-            else torch.from_numpy(tr.window.actions.copy()),
-        },
-        tr.out_dir / "checkpoint.pt",
-    )
+    """Write the replay's rows (:class:`ReplayFiles`), then ``checkpoint.pt`` atomically (actor,
+    critics, targets, optimisers, the replay's state, counters, random state; the CBF lives
+    beside it in ``cbf.pt``, also written atomically)."""
+    buffer_state = tr.replay.write(tr.buffer)
+    torch_save_atomic(checkpoint_dict(tr, buffer_state), tr.out_dir / "checkpoint.pt")
+    tr.replay.committed(buffer_state)
+
+
+def checkpoint_dict(tr: Trainer, buffer_state: dict) -> dict:
+    """What ``checkpoint.pt`` holds, with the replay buffer's state ``buffer_state``."""
+    return {
+        "format_version": CHECKPOINT_VERSION,
+        "mission": tr.base.to_data(),
+        "arm": tr.arm,
+        "seed": tr.seed,
+        "td3": tr.agent.state_dict(),
+        "buffer": buffer_state,
+        "rng": tr.rng.bit_generator.state,
+        "torch_rng": torch.get_rng_state(),
+        "total_steps": tr.total_steps,
+        "batches": tr.batches,
+        "refits": tr.refits,
+        "n_episodes": len(tr.episodes),
+        "wall_s": tr.wall_s,
+        "cpu_s": tr.cpu_s,
+        "obs_dim": tr.n_obs,
+        "act_dim": tr.n_act,
+        "demo_transitions": tr.demo_transitions,
+        "best_actor": tr.best_actor,
+        "actor_average": None if tr.average is None else tr.average.state_dict(),
+        "best_score": list(tr.best_score),
+        "n_evals": len(tr.evals),
+        "goto_rate": tr.goto_rate,
+        "goto_fit": tr.goto_fit,
+        "window_states": None
+        if tr.window is None or not len(tr.window)
+        else torch.from_numpy(tr.window.states.copy()),
+        "window_actions": None
+        if tr.window is None or not len(tr.window)
+        else torch.from_numpy(tr.window.actions.copy()),
+    }
 
 
 def load(tr: Trainer) -> None:
@@ -120,6 +208,7 @@ def load(tr: Trainer) -> None:
     if not episodes_file.is_file():
         raise DataError(f"{episodes_file}: missing; the run directory is incomplete")
     restore_learner(tr, d, path)
+    tr.replay.resumed(d["buffer"])
     tr.demo_transitions = int(d.get("demo_transitions", 0))
     if (tr.cfg.demo_bc > 0) != (tr.buffer.protected > 0):
         raise ConfigError(
@@ -149,7 +238,7 @@ def restore_learner(tr: Trainer, d: dict, source: Path) -> None:
     """Networks, optimisers, replay, random state and counters from a loaded checkpoint."""
     try:
         tr.agent.load_state_dict(d["td3"])
-        tr.buffer.load_state_dict(d["buffer"])
+        tr.buffer.load_state_dict(read_replay(d["buffer"], source.parent))
     except (RuntimeError, ValueError, KeyError) as err:
         raise DataError(f"{source}: does not fit this mission's learner ({err})") from None
     tr.rng.bit_generator.state = d["rng"]

@@ -555,3 +555,42 @@ def test_the_weight_average_follows_the_actor_with_its_time_constant(learner):
     restored.load_state_dict(average.state_dict())
     for a, b in zip(restored.module.parameters(), average.module.parameters(), strict=True):
         torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+@pytest.mark.parametrize("protected", [0, 7])
+def test_rows_since_names_every_row_written_after_a_count(protected):
+    # A copy of the rows taken at each count, brought up to date with rows_since's ranges
+    # alone, equals the buffer's rows: the ring's wrap past the protected rows, adds that
+    # straddle the end, and gaps of a whole turn or more.
+    rng = np.random.default_rng(0)
+    buf = ReplayBuffer(30, 2, 1)
+
+    def add(k):
+        buf.add(
+            rng.normal(size=(k, 2)), rng.normal(size=(k, 1)), rng.normal(size=(k, 1)),
+            rng.normal(size=k), rng.normal(size=(k, 2)), np.zeros(k),
+        )  # fmt: skip
+
+    if protected:
+        add(protected)
+        buf.protect()
+    snapshots = []
+    for k in (5, 9, 13, 1, 17, 40, 3, 23, 8):
+        snapshots.append((buf.added, buf.storage()[: len(buf)].copy()))
+        add(k)
+        for count, old in snapshots:
+            rows = np.zeros_like(buf.storage()[: len(buf)])
+            rows[: len(old)] = old
+            for start, stop in buf.rows_since(count):
+                rows[start:stop] = buf.storage()[start:stop]
+            np.testing.assert_array_equal(rows, buf.storage()[: len(buf)])
+    assert buf.full and buf.added > 2 * buf.capacity
+    assert buf.rows_since(buf.added) == []
+    assert sum(b - a for a, b in buf.rows_since(buf.added - 4)) == 4
+    # The count survives a checkpoint, and one without it loads with the same positions.
+    again = ReplayBuffer(30, 2, 1)
+    again.load_state_dict(buf.state_dict())
+    assert again.added == buf.added
+    older = ReplayBuffer(30, 2, 1)
+    older.load_state_dict({k: v for k, v in buf.state_dict().items() if k != "added"})
+    assert older.rows_since(older.added - 4) == buf.rows_since(buf.added - 4)

@@ -139,6 +139,96 @@ def test_resume_continues_exactly(tmp_path, from_expert):
             Trainer(off, "rl", 3, tmp_path / "part").run(episodes=8, resume=True)
 
 
+def _filled(trainer, k, rng):
+    """``k`` random transitions added to ``trainer``'s replay."""
+    n, a = trainer.n_obs, trainer.n_act
+    trainer.buffer.add(
+        rng.normal(size=(k, n)), rng.uniform(-1, 1, (k, a)), rng.uniform(-1, 1, (k, a)),
+        rng.normal(size=k), rng.normal(size=(k, n)), np.zeros(k),
+    )  # fmt: skip
+
+
+def _loaded(m, run_dir):
+    t = Trainer(m, "rl", 0, run_dir)
+    t.load()
+    return t
+
+
+def test_checkpoints_write_the_replay_rows_added_since_and_a_kill_keeps_the_last_one(tmp_path):
+    from flightlab.errors import DataError
+    from flightlab.train_checkpoint import ReplayFiles
+
+    m = tiny_mission()
+    m = m.replace(td3=dataclasses.replace(m.td3, buffer_size=100))
+    d, rng = tmp_path / "run", np.random.default_rng(0)
+    d.mkdir()
+    (d / "episodes.jsonl").write_text("")
+    t = Trainer(m, "rl", 0, d)
+    a, b = (d / name for name in ReplayFiles.NAMES)
+    row = t.buffer.storage().strides[0]
+    _filled(t, 60, rng)
+    t.save()  # the first checkpoint writes file a whole
+    _filled(t, 10, rng)
+    t.save()  # then file b whole
+    assert a.stat().st_size == 60 * row and b.stat().st_size == 70 * row
+    raw = bytearray(a.read_bytes())
+    raw[30 * row : 31 * row] = bytes(row)  # a mark in a row that no later add touches
+    a.write_bytes(raw)
+    _filled(t, 50, rng)  # past the end of the ring: rows 60-99, then 0-19
+    t.save()  # file a again: rows added since it was written alone
+    on_disk = np.fromfile(a, np.float32).reshape(100, -1)
+    assert not on_disk[30].any()  # the mark is still there: row 30 was not written again
+    rows = t.buffer.storage()
+    np.testing.assert_array_equal(on_disk[np.r_[0:30, 31:100]], rows[np.r_[0:30, 31:100]])
+    on_disk[30] = rows[30]
+    on_disk.tofile(a)
+    np.testing.assert_array_equal(_loaded(m, d).buffer.storage(), rows)
+
+    # Killed after the replay file was written and before the checkpoint naming it: the run
+    # resumes with the replay the checkpoint on disk counted.
+    kept, pos = rows.copy(), t.buffer.pos
+    _filled(t, 30, rng)
+    t.replay.write(t.buffer)  # file b, named by no checkpoint: killed 5 rows into it
+    b.write_bytes(b.read_bytes()[: 5 * row])
+    r = _loaded(m, d)
+    assert r.buffer.pos == pos
+    np.testing.assert_array_equal(r.buffer.storage(), kept)
+    _filled(r, 30, rng)
+    r.save()  # the resumed run writes file b whole, then a with its new rows
+    np.testing.assert_array_equal(_loaded(m, d).buffer.storage(), r.buffer.storage())
+    _filled(r, 5, rng)
+    r.save()
+    np.testing.assert_array_equal(_loaded(m, d).buffer.storage(), r.buffer.storage())
+
+    # The replay file the checkpoint names, missing or cut short, is named with what is wrong.
+    assert torch.load(d / "checkpoint.pt", weights_only=True)["buffer"]["file"] == a.name
+    a.write_bytes(a.read_bytes()[:-row])
+    with pytest.raises(DataError, match=r"replay-a.rows: .* counts 100 rows .*incomplete"):
+        _loaded(m, d)
+    a.unlink()
+    with pytest.raises(DataError, match=r"replay-a.rows: missing"):
+        _loaded(m, d)
+
+
+def test_a_format_1_checkpoint_with_its_replay_inside_still_resumes(tmp_path):
+    m = tiny_mission()
+    d, rng = tmp_path / "run", np.random.default_rng(1)
+    d.mkdir()
+    (d / "episodes.jsonl").write_text("")
+    t = Trainer(m, "rl", 0, d)
+    _filled(t, 70, rng)
+    t.save()
+    ck = torch.load(d / "checkpoint.pt", weights_only=True)
+    ck["format_version"], ck["buffer"] = 1, t.buffer.state_dict()
+    torch.save(ck, d / "checkpoint.pt")
+    for f in d.glob("replay-*.rows"):
+        f.unlink()
+    r = _loaded(m, d)
+    np.testing.assert_array_equal(r.buffer.storage(), t.buffer.storage())
+    r.save()  # its next checkpoint keeps the rows in a replay file
+    np.testing.assert_array_equal(_loaded(m, d).buffer.storage(), t.buffer.storage())
+
+
 def test_a_run_killed_before_its_first_checkpoint_starts_over_and_flies_the_same(tmp_path):
     """Killed after its demonstrations (recorded, the CBF fitted) and before a checkpoint: the
     resumed run records them afresh in the same directory and flies what an unkilled run flies."""

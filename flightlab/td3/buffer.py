@@ -91,6 +91,8 @@ class ReplayBuffer:
         self.protected = 0
         #: Whether any row added spans more than one step (mini-batches then carry ``steps``).
         self.multi_step = False
+        #: Rows added so far, over all turns of the ring (:meth:`rows_since`).
+        self.added = 0
 
     def protect(self) -> None:
         """Keep every row added so far for good (the expert's demonstrations, for
@@ -131,6 +133,25 @@ class ReplayBuffer:
             done += n
             if self.pos == self.capacity:
                 self.pos, self.full = self.protected, True
+        self.added += k
+
+    def rows_since(self, count: int) -> list[tuple[int, int]]:
+        """The ranges ``[start, stop)`` of rows that the adds after the first ``count`` rows
+        (:attr:`added`) wrote, in order; every filled row once they went around the ring."""
+        ring = self.capacity - self.protected
+        if self.added - count >= ring:
+            return [(0, len(self))]
+        out, i = [], count
+        while i < self.added:
+            if i < self.capacity:
+                stop = min(self.added, self.capacity)
+                out.append((i, stop))
+            else:
+                off = (i - self.capacity) % ring
+                stop = i + min(self.added - i, ring - off)
+                out.append((self.protected + off, self.protected + off + stop - i))
+            i = stop
+        return out
 
     def sample(
         self,
@@ -164,18 +185,27 @@ class ReplayBuffer:
             col["steps"] if self.multi_step else None,
         )
 
-    def state_dict(self) -> dict:
+    def state_dict(self, rows: bool = True) -> dict:
         """The filled rows as one tensor (loadable with ``weights_only=True``), each field's
-        width in them, and the position. One contiguous copy of the rows: at 200,000
-        transitions 10 ms, against 34 ms for a copy of each field's column view."""
-        rows = torch.from_numpy(self._rows[: len(self)].copy())
-        return {
-            "rows": rows,
+        width in them, and the position; without the rows if not ``rows`` (a checkpoint that
+        keeps them apart, :class:`flightlab.train_checkpoint.ReplayFiles`). One contiguous copy
+        of the rows: at 200,000 transitions 10 ms, against 34 ms for a copy of each field's
+        column view."""
+        state = {
             "widths": list(self._widths),
             "pos": self.pos,
             "full": self.full,
             "protected": self.protected,
+            "added": self.added,
         }
+        if rows:
+            state["rows"] = torch.from_numpy(self._rows[: len(self)].copy())
+        return state
+
+    def storage(self) -> np.ndarray:
+        """The ring's rows ``(capacity, width)`` float32, in place (not a copy): rows
+        ``[0, len)`` are filled; each field's columns in ``_FIELDS`` order."""
+        return self._rows
 
     def load_state_dict(self, d: dict) -> None:
         """Restore from :meth:`state_dict` (or from the per-field arrays of older checkpoints)."""
@@ -185,6 +215,19 @@ class ReplayBuffer:
         self.multi_step = bool((self.steps[:n] != 1.0).any())
         if self.full and n < self.capacity:  # a larger buffer than the saved one: not full yet
             self.pos, self.full = n, False
+        # The saved count where it puts the next row at pos; else (older checkpoints, another
+        # capacity) a count that does, which is all rows_since needs of it.
+        added, ring = int(d.get("added", -1)), self.capacity - self.protected
+        fits = (
+            added >= self.capacity and (added - self.capacity) % ring == self.pos - self.protected
+            if self.full
+            else added == self.pos
+        )
+        self.added = (
+            added
+            if fits
+            else (self.capacity + self.pos - self.protected if self.full else self.pos)
+        )
 
     def _load_rows(self, d: dict) -> int:
         """The rows of :meth:`state_dict`; returns how many."""
