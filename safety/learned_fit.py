@@ -203,19 +203,27 @@ class TorchClassK:
 
 
 def _hinges(
-    h_e: torch.Tensor,
-    hdot: torch.Tensor,
-    h_l: torch.Tensor,
+    values: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
     safe: torch.Tensor,
     cfg: LearnedCbf,
     alpha: Callable[[torch.Tensor], torch.Tensor],
 ) -> tuple[torch.Tensor | None, torch.Tensor | None, torch.Tensor | None]:
-    """The hinges per point of T_s, T_u and T_e (None for a term without points)."""
+    """The hinges per point of T_s, T_u and T_e (None for a term without points), from
+    ``values`` = (h_e, hdot, h_l) of :func:`hinge_values`."""
+    h_e, hdot, h_l = values
     return (
         torch.relu(cfg.gamma_safe - h_e[safe]) if bool(safe.any()) else None,
         torch.relu(cfg.gamma_unsafe + h_l) if len(h_l) else None,
         torch.relu(cfg.gamma_exp - (hdot + alpha(h_e))) if len(h_e) else None,
     )
+
+
+def _means(hinges: tuple[torch.Tensor | None, ...]) -> dict[str, torch.Tensor]:
+    zero = torch.zeros(())
+    return {
+        k: zero if r is None else r.mean()
+        for k, r in zip(("T_s", "T_u", "T_e"), hinges, strict=True)
+    }
 
 
 def hinge_values(
@@ -229,12 +237,7 @@ def hinge_values(
     """T_s, T_u, T_e (means) from h at the expert features ``h_e`` with its rate ``hdot`` =
     dh/dz . zdot there, and h at the layer samples ``h_l``; ``safe`` marks X_bar_safe in the
     expert features (a subset of them: h there is ``h_e``'s)."""
-    zero = torch.zeros(())
-    hinges = _hinges(h_e, hdot, h_l, safe, cfg, alpha)
-    return {
-        k: zero if r is None else r.mean()
-        for k, r in zip(("T_s", "T_u", "T_e"), hinges, strict=True)
-    }
+    return _means(_hinges((h_e, hdot, h_l), safe, cfg, alpha))
 
 
 def hinge_adjoints(
@@ -249,12 +252,8 @@ def hinge_adjoints(
     """:func:`hinge_values`, and the gradient of ``w_s T_s + w_u T_u + w_e T_e`` (``weights``)
     in ``h_e``, ``hdot`` and ``h_l`` (None where no term holds them): the float32 operations of
     autograd's backward pass through :func:`hinge_values`, without building its graph."""
-    r_s, r_u, r_e = _hinges(h_e, hdot, h_l, safe, cfg, alpha)
-    zero, one = torch.zeros(()), torch.ones(())
-    terms = {
-        k: zero if r is None else r.mean()
-        for k, r in zip(("T_s", "T_u", "T_e"), (r_s, r_u, r_e), strict=True)
-    }
+    r_s, r_u, r_e = _hinges((h_e, hdot, h_l), safe, cfg, alpha)
+    terms, one = _means((r_s, r_u, r_e)), torch.ones(())
 
     def of_hinge(r: torch.Tensor, w: float) -> torch.Tensor:
         # d (w mean(relu(x))) / dx: the product's, the mean's and the relu's backward
