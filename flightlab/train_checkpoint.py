@@ -112,13 +112,11 @@ class ReplayFiles:
         self.current = self.NAMES.index(state["file"])
 
     def resumed(self, state: dict) -> None:
-        """The run resumed from a checkpoint with buffer ``state``: its file is current, the
-        other one's content unknown."""
+        """The run resumed from a checkpoint with buffer ``state``: its file is current, and
+        both are written whole next (the other one may have been cut short by the kill; the
+        buffer may count its rows anew, resumed into another ``td3.buffer_size``)."""
         self.synced = [None, None]
-        self.current = None
-        if "file" in state:
-            self.current = self.NAMES.index(state["file"])
-            self.synced[self.current] = int(state["added"])
+        self.current = self.NAMES.index(state["file"]) if "file" in state else None
 
 
 def read_replay(state: dict, run_dir: Path) -> dict:

@@ -194,7 +194,7 @@ def test_checkpoints_write_the_replay_rows_added_since_and_a_kill_keeps_the_last
     assert r.buffer.pos == pos
     np.testing.assert_array_equal(r.buffer.storage(), kept)
     _filled(r, 30, rng)
-    r.save()  # the resumed run writes file b whole, then a with its new rows
+    r.save()  # the resumed run writes file b whole, then a
     np.testing.assert_array_equal(_loaded(m, d).buffer.storage(), r.buffer.storage())
     _filled(r, 5, rng)
     r.save()
@@ -208,6 +208,23 @@ def test_checkpoints_write_the_replay_rows_added_since_and_a_kill_keeps_the_last
     a.unlink()
     with pytest.raises(DataError, match=r"replay-a.rows: missing"):
         _loaded(m, d)
+
+
+def test_a_run_resumed_into_a_larger_replay_keeps_its_rows_in_every_checkpoint(tmp_path):
+    m = tiny_mission()
+    small = m.replace(td3=dataclasses.replace(m.td3, buffer_size=100))
+    large = m.replace(td3=dataclasses.replace(m.td3, buffer_size=150))
+    d, rng = tmp_path / "run", np.random.default_rng(2)
+    d.mkdir()
+    (d / "episodes.jsonl").write_text("")
+    t = Trainer(small, "rl", 0, d)
+    _filled(t, 130, rng)  # around the ring once: the count (130) is not the rows held (100)
+    t.save()
+    r = _loaded(large, d)
+    for k in (10, 5, 20):
+        _filled(r, k, rng)
+        r.save()
+        np.testing.assert_array_equal(_loaded(large, d).buffer.storage(), r.buffer.storage())
 
 
 def test_a_format_1_checkpoint_with_its_replay_inside_still_resumes(tmp_path):
