@@ -1,4 +1,5 @@
-"""Benchmark: the compiled TD3 update called directly against the same graphs through dynamo.
+"""Benchmark: the compiled TD3 update called directly against the same graphs through dynamo,
+and through inductor's C++ wrapper against its Python wrapper.
 
 ``td3.compile`` compiles one graph per kind of update through ``torch.compile``; once a kind is
 compiled, :class:`flightlab.td3.TD3` calls its graph directly, skipping dynamo's frame
@@ -10,10 +11,15 @@ them:
   paths (the missions' network size and ``--hidden``), medians reported;
 - with ``--train MISSION``, inside a real training run (``flightlab train``'s trainer, the arm
   ``--arm``), the learner switched between the paths every ``--every`` updates: the updates'
-  own time, with the safety chain, the simulation and the evaluations between them.
+  own time, with the safety chain, the simulation and the evaluations between them;
+- with ``--wrapper``, two learners, one compiled with the C++ wrapper that training uses
+  (``flightlab.td3.fast.CPP_WRAPPER``) and one with inductor's Python wrapper, both called
+  directly, in alternated rounds (medians). They run the same kernels in the same order
+  (tests/test_td3.py checks the buffers bit for bit).
 
-Run: ``python bench/bench_dispatch.py`` or
-``python bench/bench_dispatch.py --train missions/obstacles.yaml --episodes 300 --out DIR``.
+Run: ``python bench/bench_dispatch.py``,
+``python bench/bench_dispatch.py --train missions/obstacles.yaml --episodes 300 --out DIR`` or
+``python bench/bench_dispatch.py --wrapper``.
 """
 
 from __future__ import annotations
@@ -51,6 +57,31 @@ def in_process(mission: Path, hidden: tuple[int, ...]) -> None:
         f"[dispatch] hidden {hidden}, batch {cfg.batch_size}: through dynamo {dynamo:,.0f} "
         f"updates/s (1.00x), direct {direct:,.0f} updates/s ({direct / dynamo:.2f}x); medians "
         f"of {ROUNDS} alternated rounds; compile and warm-up {warm_s:.1f} s"
+    )
+
+
+def wrappers(mission: Path, hidden: tuple[int, ...]) -> None:
+    """Alternated rounds of a learner compiled with the C++ wrapper and one with the Python one."""
+    from flightlab.td3 import fast
+
+    m = load_mission(mission)
+    n_obs, n_act = obs_dim(m), 2 * m.n_agents
+    cfg = dataclasses.replace(m.td3, hidden=hidden, compile=True)
+    rounds = {}
+    for cpp in (False, True):
+        fast.CPP_WRAPPER = cpp
+        torch._dynamo.reset()  # each learner compiles its own graphs
+        rounds[cpp], _ = ours(n_obs, n_act, cfg)
+    fast.CPP_WRAPPER = True
+    rates: dict[bool, list[float]] = {True: [], False: []}
+    for _ in range(ROUNDS):
+        for cpp in (False, True):
+            rates[cpp].append(rounds[cpp]())
+    python, cpp = (float(np.median(rates[k])) for k in (False, True))
+    print(
+        f"[wrapper] hidden {hidden}, batch {cfg.batch_size}: Python wrapper {python:,.0f} "
+        f"updates/s (1.00x), C++ wrapper {cpp:,.0f} updates/s ({cpp / python:.2f}x); medians of "
+        f"{ROUNDS} alternated rounds, both called directly"
     )
 
 
@@ -92,6 +123,9 @@ def main() -> None:
     parser.add_argument("--mission", type=Path, default=ROOT / "missions/obstacles.yaml")
     parser.add_argument("--hidden", default="64,64", help="in-process rounds' widths (64,64)")
     parser.add_argument("--train", type=Path, help="a mission to train on instead")
+    parser.add_argument(
+        "--wrapper", action="store_true", help="C++ against Python wrapper, in process"
+    )
     parser.add_argument("--arm", default="cbf+shield")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--episodes", type=int, default=300)
@@ -105,7 +139,7 @@ def main() -> None:
     )
     if args.train is None:
         hidden = tuple(int(w) for w in args.hidden.split(","))
-        in_process(args.mission, hidden)
+        (wrappers if args.wrapper else in_process)(args.mission, hidden)
         return
     if args.out is None:
         parser.error("--train needs --out DIR (a new directory for the training run)")

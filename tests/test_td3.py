@@ -435,6 +435,31 @@ def test_compiled_update_equals_the_eager_update(bc, preact):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-7)
 
 
+@pytest.mark.slow  # two compiles
+def test_the_cpp_wrapper_computes_what_the_python_wrapper_does_bit_for_bit(monkeypatch):
+    """td3.compile's graphs are called through inductor's C++ wrapper (fast.CPP_WRAPPER): the
+    same kernels in the same order as its Python wrapper, so six updates of each kind of graph
+    leave every buffer equal to the last bit."""
+    import flightlab.td3.fast as fast
+
+    cfg = dataclasses.replace(TD3Config(), hidden=(16, 16), tau=0.05, compile=True)
+    agents = {}
+    for cpp in (False, True):
+        monkeypatch.setattr(fast, "CPP_WRAPPER", cpp)
+        torch._dynamo.reset()  # each compiles its own graphs
+        agents[cpp] = agent = TD3(5, 4, cfg, seed=5)
+        for k in range(6):
+            torch.manual_seed(k)
+            agent.update(tiny_batch(20 + k, n=32, obs=5, act=4))
+        assert len(agent._graphs) == 2  # critic only, critic and actor: called directly
+        for fn, _ in agent._graphs.values():  # the wrapper asked for (inductor's source)
+            assert ("def call(self, args)" in fn.source_code) is not cpp
+    py, cpp = agents[False], agents[True]
+    for name, a in py._state_tensors().items():
+        assert torch.equal(a, cpp._state_tensors()[name]), name
+    assert not torch.equal(py._critic_flat, TD3(5, 4, cfg, seed=5)._critic_flat)  # they moved
+
+
 @pytest.mark.slow
 def test_compile_without_a_compiler_says_what_to_set(monkeypatch):
     import torch._inductor.config as inductor_config

@@ -381,14 +381,22 @@ class TD3(ReferenceTD3):
 #: What :func:`_inductor` compiled last: ``(graph, ids of its example inputs, outputs)``.
 _last_compiled: list[tuple[Callable, list[int], int]] = []
 
+#: Whether inductor writes the code that calls a graph's kernels in C++ (its ``cpp_wrapper``)
+#: instead of Python. The same kernels and library calls in the same order, so the same numbers
+#: bit for bit (tests/test_td3.py); at (64, 64) the Python wrapper's ~100 statements per call
+#: (allocations, views, size asserts) were about a sixth of an update on this machine
+#: (``python bench/bench_dispatch.py --wrapper``). Read when a graph compiles.
+CPP_WRAPPER = True
+
 
 def _inductor(gm: torch.fx.GraphModule, example_inputs: list) -> Callable:
-    """The inductor backend as ``torch.compile``'s default runs it, keeping the graph it compiled
-    and the identities of its inputs for :meth:`TD3._keep_graph` (one function for every
-    learner, so that dynamo shares the graphs between them as it does for its own backend)."""
+    """The inductor backend as ``torch.compile``'s default runs it (with :data:`CPP_WRAPPER`),
+    keeping the graph it compiled and the identities of its inputs for
+    :meth:`TD3._keep_graph` (one function for every learner, so that dynamo shares the graphs
+    between them as it does for its own backend)."""
     from torch._inductor.compile_fx import compile_fx
 
-    compiled = compile_fx(gm, example_inputs)
+    compiled = compile_fx(gm, example_inputs, config_patches={"cpp_wrapper": CPP_WRAPPER})
     outputs = gm.graph.output_node().args[0]
     _last_compiled[:] = [(compiled, [id(x) for x in example_inputs], len(outputs))]
     return compiled
