@@ -420,12 +420,11 @@ class Trainer:
         averaging = self.tcfg.deliver == "average"
         if averaging and self.average is None and n > 0:
             self.average = WeightAverage(self.agent.actor, self.tcfg.average_updates)
-        for _ in range(n):
-            metrics = self.agent.update(
-                self.buffer.sample(
-                    self.cfg.batch_size, self.rng, self.cfg.learn_from, bc_weights(self.cfg)
-                )
-            )
+        batches = self.buffer.sample_many(
+            n, self.cfg.batch_size, self.rng, self.cfg.learn_from, bc_weights(self.cfg)
+        )
+        for batch in batches:
+            metrics = self.agent.update(batch)
             if averaging:
                 self.average.update()
         return metrics

@@ -363,6 +363,37 @@ def test_sample_marks_the_transitions_the_chain_rewrote():
     assert buf.sample(4, np.random.default_rng(0)).bc_weight is None  # not asked: not formed
 
 
+@pytest.mark.parametrize("size", [10, 200_003])  # a full ring, a ring partly filled
+@pytest.mark.parametrize("chunk_bytes", [1, 3 * 7 * 9 * 4, 1 << 30])  # 1 batch, 3, all 13
+def test_sample_many_gives_the_batches_of_as_many_samples(monkeypatch, size, chunk_bytes):
+    """One draw of indices for many batches is the draws of one batch after another: the same
+    batches, fields, strides and random state after, whether gathered in chunks or at once."""
+    import flightlab.td3.buffer as buffer
+
+    monkeypatch.setattr(buffer, "SAMPLE_BYTES", chunk_bytes)
+    buf = ReplayBuffer(size, 2, 1)  # rows of 2 + 2 + 1 + 1 + 3 = 9 floats
+    rng = np.random.default_rng(3)
+    n = min(size, 9000)
+    proposed = rng.uniform(-1, 1, (n, 1))
+    executed = np.where(rng.random((n, 1)) < 0.5, proposed, 0.0)
+    buf.add(rng.normal(size=(n, 2)), executed, proposed, rng.normal(size=n),
+            rng.normal(size=(n, 2)), rng.random(n) < 0.1, steps=rng.integers(1, 4, n))  # fmt: skip
+    buf.protected = 5
+    for action, bc in (("executed", None), ("proposed", (0.4, 0.7))):
+        one, many = np.random.default_rng(8), np.random.default_rng(8)
+        one.normal(size=3), many.normal(size=3)
+        singles = [buf.sample(7, one, action, bc) for _ in range(13)]
+        batches = list(buf.sample_many(13, 7, many, action, bc))
+        assert len(batches) == 13
+        for a, b in zip(singles, batches, strict=True):
+            for x, y in zip(a, b, strict=True):
+                assert (x is None) == (y is None)
+                if x is not None:
+                    assert torch.equal(x, y) and x.stride() == y.stride()
+        assert one.bit_generator.state == many.bit_generator.state
+    assert batches[0].bc_weight is not None and batches[0].steps is not None
+
+
 def test_protected_rows_are_kept_and_weighted_as_demonstrations():
     buf = ReplayBuffer(5, 1, 1)
     z = np.zeros((2, 1))

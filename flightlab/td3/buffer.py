@@ -17,10 +17,14 @@ Example::
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from typing import NamedTuple
 
 import numpy as np
 import torch
+
+#: At most this many bytes of rows gathered at once by :meth:`ReplayBuffer.sample_many`.
+SAMPLE_BYTES = 4 << 20
 
 
 class Batch(NamedTuple):
@@ -166,6 +170,39 @@ class ReplayBuffer:
         proposed differ by more than 1e-6 plus ``beta_demo`` on the protected rows."""
         idx = rng.integers(0, len(self), n)
         rows = self._rows.take(idx, axis=0)  # the method: 1.5 us less than np.take here
+        return self._batch(rows, idx, action, bc)
+
+    def sample_many(
+        self,
+        count: int,
+        n: int,
+        rng: np.random.Generator,
+        action: str = "executed",
+        bc: tuple[float, float] | None = None,
+    ) -> Iterator[Batch]:
+        """``count`` mini-batches, the ones ``count`` calls of :meth:`sample` would give.
+
+        numpy's bounded integers keep their spare 32 bits in the generator's state, so one draw
+        of ``(count, n)`` indices is ``count`` draws of ``n`` (tested); the rows of up to
+        :data:`SAMPLE_BYTES` of batches are gathered at once. Drawing and gathering per batch
+        took about 60 us beside a compiled update, which leaves numpy's code out of the cache.
+        The buffer must not change while the batches are taken."""
+        per = max(1, SAMPLE_BYTES // (n * self._rows.itemsize * self._rows.shape[1]))
+        for start in range(0, count, per):
+            k = min(per, count - start)
+            idx = rng.integers(0, len(self), (k, n))
+            rows = self._rows.take(idx.reshape(-1), axis=0).reshape(k, n, -1)
+            for j in range(k):
+                yield self._batch(rows[j], idx[j], action, bc)
+
+    def _batch(
+        self,
+        rows: np.ndarray,
+        idx: np.ndarray,
+        action: str,
+        bc: tuple[float, float] | None,
+    ) -> Batch:
+        """The mini-batch of gathered ``rows`` (the buffer's rows ``idx``)."""
         # Column views taken in numpy and wrapped: the same tensors as slicing a wrapped block,
         # at half the cost per field.
         col = {name: torch.from_numpy(rows[:, key]) for name, key in self._keys.items()}
