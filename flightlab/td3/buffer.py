@@ -184,9 +184,9 @@ class ReplayBuffer:
 
         numpy's bounded integers keep their spare 32 bits in the generator's state, so one draw
         of ``(count, n)`` indices is ``count`` draws of ``n`` (tested); the rows of up to
-        :data:`SAMPLE_BYTES` of batches are gathered at once. Drawing and gathering per batch
-        took about 60 us beside a compiled update, which leaves numpy's code out of the cache.
-        The buffer must not change while the batches are taken."""
+        :data:`SAMPLE_BYTES` of batches are gathered at once (for a step's 20 updates about 1 %
+        faster than one ``sample`` per update, docs/benchmarks.md). The buffer must not change
+        while the batches are taken."""
         per = max(1, SAMPLE_BYTES // (n * self._rows.itemsize * self._rows.shape[1]))
         for start in range(0, count, per):
             k = min(per, count - start)

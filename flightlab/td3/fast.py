@@ -384,7 +384,7 @@ _last_compiled: list[tuple[Callable, list[int], int]] = []
 #: Whether inductor writes the code that calls a graph's kernels in C++ (its ``cpp_wrapper``)
 #: instead of Python. The same kernels and library calls in the same order, so the same numbers
 #: bit for bit (tests/test_td3.py); at (64, 64) the Python wrapper's ~100 statements per call
-#: (allocations, views, size asserts) were about a sixth of an update on this machine
+#: (allocations, views, size asserts) were a tenth to a sixth of an update on this machine
 #: (``python bench/bench_dispatch.py --wrapper``). Read when a graph compiles.
 CPP_WRAPPER = True
 
