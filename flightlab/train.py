@@ -176,10 +176,10 @@ class Trainer:
         act = torch.from_numpy(self.buffer.action[:n].copy())
         bc_loss = self.agent.pretrain_actor(obs, act, steps, self.tcfg.pretrain_lr, g)
         metrics: dict[str, float] = {}
-        for _ in range(steps):
-            metrics = self.agent.critic_update(
-                self.buffer.sample(self.cfg.batch_size, self.rng, self.cfg.learn_from)
-            )
+        for batch in self.buffer.sample_many(
+            steps, self.cfg.batch_size, self.rng, self.cfg.learn_from
+        ):
+            metrics = self.agent.critic_update(batch)
         self.progress(
             f"[{self.arm} seed {self.seed}] pretrained on {n} demonstration transitions: "
             f"{steps} cloning steps (loss {bc_loss:.4f}), {steps} critic updates "
