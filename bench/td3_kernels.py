@@ -4,8 +4,9 @@ alone, could run on this core, against stable-baselines3's TD3 measured in the s
 The update of ``missions/collision.yaml``'s TD3 (at ``--hidden``) is compiled through inductor's
 Python wrapper, whose module calls each fused kernel and each matmul from Python: every call is
 timed over ``--calls`` calls of each of the two graphs (the critic step alone; the critic and
-the actor steps). Per graph it prints the matmuls by shape (us per call and GFLOP/s, the FLOP
-counted from the operands' shapes), the fused kernels, and the wrapper's own statements.
+the actor steps), in rounds alternated with the other figures. Per graph it prints the matmuls
+by shape (us per call and GFLOP/s, the FLOP counted from the operands' shapes), the fused
+kernels, and the wrapper's own statements.
 
 Per update (the average over ``td3.policy_delay`` updates, one with the actor step): the
 matmuls' time and FLOP (beside ``bench_td3.update_macs``) and the other kernels' time; the
@@ -28,6 +29,7 @@ import dataclasses
 import math
 import platform
 import time
+from collections.abc import Callable
 from types import ModuleType, SimpleNamespace
 
 import numpy as np
@@ -69,64 +71,68 @@ def _flop(args: tuple) -> float:
     return 2.0 * math.prod(a.shape[:-1]) * a.shape[-1] * b.shape[-1]
 
 
-def time_graph(mod: ModuleType, calls: int) -> tuple[float, dict, dict]:
-    """``calls`` calls of ``mod`` -> (us per call, {kernel: us per call}, {matmul: FLOP per
-    call}); a matmul's key is its shapes, which one call of the graph may use more than once."""
-    spent: collections.Counter[str] = collections.Counter()
-    flop: collections.Counter[str] = collections.Counter()
+class GraphTimer:
+    """One compiled graph's module with a timer around each matmul and fused kernel it calls (the
+    module is this benchmark's alone: the learner that compiled it is not used again)."""
 
-    def timed(key_of, f):
+    def __init__(self, mod: ModuleType) -> None:
+        self.mod = mod
+        self.spent: collections.Counter[str] = collections.Counter()
+        self.flop: collections.Counter[str] = collections.Counter()
+        extern = mod.extern_kernels
+        wrapped = SimpleNamespace(
+            **{k: getattr(extern, k) for k in dir(extern) if not k.startswith("__")}
+        )
+        for name in MATMULS:
+            if hasattr(extern, name):
+                setattr(wrapped, name, self._timed(self._matmul_key(name), getattr(extern, name)))
+        mod.extern_kernels = wrapped
+        for k in [k for k in dir(mod) if k.startswith("cpp_fused")]:
+            label = "fused " + k[len("cpp_fused_") :]
+            setattr(mod, k, self._timed(lambda _, label=label: label, getattr(mod, k)))
+        self.args = mod.get_args()
+        for _ in range(20):
+            mod.call(list(self.args))
+
+    def _timed(self, key_of: Callable, f: Callable) -> Callable:
         def g(*args, **kwargs):
             key = key_of(args)
             t = time.perf_counter()
             out = f(*args, **kwargs)
-            spent[key] += time.perf_counter() - t
+            self.spent[key] += time.perf_counter() - t
             return out
 
         return g
 
-    def matmul_key(name):
-        def key(args):
+    def _matmul_key(self, name: str) -> Callable:
+        def key(args: tuple) -> str:
             a, b = [x for x in args if isinstance(x, torch.Tensor) and x.dim() >= 2][-2:]
             k = f"{name} {tuple(a.shape)} x {tuple(b.shape)}"
-            flop[k] += _flop(args)
+            self.flop[k] += _flop(args)
             return k
 
         return key
 
-    fused = {k: getattr(mod, k) for k in dir(mod) if k.startswith("cpp_fused")}
-    extern = mod.extern_kernels
-    wrapped = SimpleNamespace(
-        **{k: getattr(extern, k) for k in dir(extern) if not k.startswith("__")}
-    )
-    for name in MATMULS:
-        if hasattr(extern, name):
-            setattr(wrapped, name, timed(matmul_key(name), getattr(extern, name)))
-    try:
-        mod.extern_kernels = wrapped
-        for k, f in fused.items():
-            setattr(mod, k, timed(lambda _, k=k: "fused " + k[len("cpp_fused_") :], f))
-        args = mod.get_args()
-        for _ in range(20):
-            mod.call(list(args))
-        spent.clear()
-        flop.clear()
+    def round(self, calls: int) -> tuple[float, dict[str, float], dict[str, float]]:
+        """``calls`` calls -> (us per call, {kernel: us per call}, {matmul: FLOP per call}); a
+        matmul's key is its shapes, which one call of the graph may use more than once."""
+        self.spent.clear()
+        self.flop.clear()
         t = time.perf_counter()
         for _ in range(calls):
-            mod.call(list(args))
+            self.mod.call(list(self.args))
         total = (time.perf_counter() - t) / calls
-    finally:
-        mod.extern_kernels = extern
-        for k, f in fused.items():
-            setattr(mod, k, f)
-    per_call = {k: v / calls for k, v in flop.items()}
-    return 1e6 * total, {k: 1e6 * v / calls for k, v in spent.items()}, per_call
+        return (
+            1e6 * total,
+            {k: 1e6 * v / calls for k, v in self.spent.items()},
+            {k: v / calls for k, v in self.flop.items()},
+        )
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--hidden", default="256,256", help="the networks' widths (256,256)")
-    parser.add_argument("--calls", type=int, default=500, help="timed calls per graph (500)")
+    parser.add_argument("--calls", type=int, default=900, help="timed calls per graph (900)")
     args = parser.parse_args()
     try:
         hidden = tuple(int(w) for w in args.hidden.split(","))
@@ -143,10 +149,26 @@ def main() -> None:
     n_obs, n_act = obs_dim(m), 2 * m.n_agents
     cfg = dataclasses.replace(m.td3, hidden=hidden, compile=True)
 
+    timers = [GraphTimer(mod) for mod in _compiled_modules(n_obs, n_act, cfg)]
+    compiled, _ = ours(n_obs, n_act, cfg)
+    hot = gemm(cfg.batch_size, max(hidden))
+    try:
+        peer = sb3(n_obs, n_act, cfg)
+    except ImportError:
+        peer = None
+    # Every figure in alternated rounds, medians reported: the machine's speed drifts.
+    per_graph: list[list[tuple]] = [[] for _ in timers]
+    rounds = []
+    for _ in range(ROUNDS):
+        for timer, out in zip(timers, per_graph, strict=True):
+            out.append(timer.round(max(1, args.calls // ROUNDS)))
+        rounds.append((compiled(), hot(), peer() if peer else math.nan))
+    comp, cache, base = (float(np.median([r[k] for r in rounds])) for k in range(3))
     graphs = []
-    for mod in _compiled_modules(n_obs, n_act, cfg):
-        total, kernels, flop = time_graph(mod, args.calls)
-        graphs.append((total, kernels, flop))
+    for out in per_graph:
+        total = float(np.median([r[0] for r in out]))
+        kernels = {k: float(np.median([r[1][k] for r in out])) for k in out[0][1]}
+        graphs.append((total, kernels, out[0][2]))
     # The graph with more matmuls is the one with the actor step.
     graphs.sort(key=lambda g: len(g[2]))
     per_update = collections.defaultdict(float)  # averaged over policy_delay updates
@@ -168,14 +190,6 @@ def main() -> None:
         per_update["other_us"] += weight * other
         per_update["flop"] += weight * sum(flop.values())
 
-    compiled, _ = ours(n_obs, n_act, cfg)
-    hot = gemm(cfg.batch_size, max(hidden))
-    try:
-        peer = sb3(n_obs, n_act, cfg)
-    except ImportError:
-        peer = None
-    rounds = [(compiled(), hot(), peer() if peer else math.nan) for _ in range(ROUNDS)]
-    comp, cache, base = (float(np.median([r[k] for r in rounds])) for k in range(3))
     kernels_only = 1e6 / (per_update["mm_us"] + per_update["other_us"])
     ceiling = cache / per_update["flop"]
     macs = update_macs(n_obs, n_act, hidden, cfg.batch_size, d)
