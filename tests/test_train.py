@@ -369,6 +369,56 @@ def test_train_from_runs_and_fly_the_checkpoint(tmp_path, capsys):
     )
 
 
+def _flip_a_bit_of_the_largest_record(src, dst):
+    """Copy the zip archive ``src`` to ``dst`` with one bit of its largest record's data flipped."""
+    import zipfile
+
+    with zipfile.ZipFile(src) as archive:
+        rec = max(archive.infolist(), key=lambda i: i.file_size)
+    data = bytearray(src.read_bytes())
+    # The local header: 30 bytes, the name, the extra field; then the record's bytes (stored).
+    with open(src, "rb") as fh:
+        fh.seek(rec.header_offset + 26)
+        name_len, extra_len = (int.from_bytes(fh.read(2), "little") for _ in range(2))
+    data[rec.header_offset + 30 + name_len + extra_len + rec.file_size // 2] ^= 0x10
+    dst.write_bytes(bytes(data))
+    return rec.filename
+
+
+def test_a_damaged_training_checkpoint_is_refused_with_its_record_named(tmp_path, capsys):
+    from flightlab.errors import DataError
+    from flightlab.learned_policy import load_training_checkpoint
+
+    m = tiny_mission("connectivity")
+    Trainer(m, "rl", 0, tmp_path / "t").run(episodes=2)
+    good = tmp_path / "t" / "checkpoint.pt"
+    assert load_training_checkpoint(good)["n_episodes"] == 2
+    bad_dir = tmp_path / "bad"
+    bad_dir.mkdir()
+    bad = bad_dir / "checkpoint.pt"
+    record = _flip_a_bit_of_the_largest_record(good, bad)
+    before = bad.read_bytes()
+    with pytest.raises(DataError, match=rf"{bad}: damaged \(its record {record} fails its CRC-32"):
+        load_training_checkpoint(bad)
+    # Through the command line: one line naming the file, exit 2, the file and its run untouched.
+    data = mission_data("connectivity")
+    data.update(TINY)
+    mission = tmp_path / "m.yaml"
+    mission.write_text(yaml.safe_dump(data))
+    capsys.readouterr()
+    assert main(["fly", str(mission), "--policy", str(bad), "--run-dir", str(tmp_path / "f")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(bad) in err[0] and "damaged" in err[0]
+    assert not (tmp_path / "f").exists()
+    for name in ("replay-a.rows", "replay-b.rows", "episodes.jsonl", "evals.jsonl"):
+        if (tmp_path / "t" / name).exists():
+            (bad_dir / name).write_bytes((tmp_path / "t" / name).read_bytes())
+    assert main(["train", str(mission), "--arm", "rl", "--out", str(bad_dir), "--resume"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "damaged" in err[0]
+    assert bad.read_bytes() == before
+
+
 def test_training_starts_are_perturbed_inside_every_barrier(tmp_path):
     from safety.barriers import LookaheadBarriers
 
