@@ -65,10 +65,10 @@ def _compiled_modules(n_obs: int, n_act: int, cfg) -> list[ModuleType]:
     return mods
 
 
-def _flop(args: tuple) -> float:
-    """2 M K N (times the batch) of a matmul call, from its last two matrix operands."""
+def _operands(args: tuple) -> tuple[torch.Tensor, torch.Tensor]:
+    """The two matrices a matmul call multiplies: its last two operands of 2 or more dims."""
     a, b = [x for x in args if isinstance(x, torch.Tensor) and x.dim() >= 2][-2:]
-    return 2.0 * math.prod(a.shape[:-1]) * a.shape[-1] * b.shape[-1]
+    return a, b
 
 
 class GraphTimer:
@@ -106,9 +106,9 @@ class GraphTimer:
 
     def _matmul_key(self, name: str) -> Callable:
         def key(args: tuple) -> str:
-            a, b = [x for x in args if isinstance(x, torch.Tensor) and x.dim() >= 2][-2:]
+            a, b = _operands(args)
             k = f"{name} {tuple(a.shape)} x {tuple(b.shape)}"
-            self.flop[k] += _flop(args)
+            self.flop[k] += 2.0 * math.prod(a.shape[:-1]) * a.shape[-1] * b.shape[-1]  # 2 M K N
             return k
 
         return key

@@ -262,6 +262,15 @@ def test_a_run_killed_before_its_first_checkpoint_starts_over_and_flies_the_same
     np.testing.assert_allclose(a, b, rtol=0, atol=1e-9)
 
 
+def tiny_mission_file(tmp_path, name="connectivity"):
+    """The mission ``name`` with :data:`TINY`'s sizes, as a file ``m.yaml`` in ``tmp_path``."""
+    data = mission_data(name)
+    data.update(TINY)
+    path = tmp_path / "m.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
 def batches_of_four(tmp_path):
     """A tiny collision training mission file with batches of 4 episodes of 200 steps."""
     data = mission_data("collision")
@@ -327,10 +336,7 @@ def test_kill_and_resume_through_the_cli(tmp_path):
 def test_train_from_runs_and_fly_the_checkpoint(tmp_path, capsys):
     m = tiny_mission("connectivity")
     Trainer(m, "rl", 0, tmp_path / "t").run(episodes=2)
-    data = mission_data("connectivity")
-    data.update(TINY)
-    path = tmp_path / "m.yaml"
-    path.write_text(yaml.safe_dump(data))
+    path = tiny_mission_file(tmp_path)
     ckpt = tmp_path / "t" / "checkpoint.pt"
     assert main(
         ["fly", str(path), "--policy", str(ckpt), "--run-dir", str(tmp_path / "fly"), "--quiet"]
@@ -377,10 +383,9 @@ def _flip_a_bit_of_the_largest_record(src, dst):
         rec = max(archive.infolist(), key=lambda i: i.file_size)
     data = bytearray(src.read_bytes())
     # The local header: 30 bytes, the name, the extra field; then the record's bytes (stored).
-    with open(src, "rb") as fh:
-        fh.seek(rec.header_offset + 26)
-        name_len, extra_len = (int.from_bytes(fh.read(2), "little") for _ in range(2))
-    data[rec.header_offset + 30 + name_len + extra_len + rec.file_size // 2] ^= 0x10
+    at = rec.header_offset
+    name_len, extra_len = (int.from_bytes(data[at + k : at + k + 2], "little") for k in (26, 28))
+    data[at + 30 + name_len + extra_len + rec.file_size // 2] ^= 0x10
     dst.write_bytes(bytes(data))
     return rec.filename
 
@@ -401,10 +406,7 @@ def test_a_damaged_training_checkpoint_is_refused_with_its_record_named(tmp_path
     with pytest.raises(DataError, match=rf"{bad}: damaged \(its record {record} fails its CRC-32"):
         load_training_checkpoint(bad)
     # Through the command line: one line naming the file, exit 2, the file and its run untouched.
-    data = mission_data("connectivity")
-    data.update(TINY)
-    mission = tmp_path / "m.yaml"
-    mission.write_text(yaml.safe_dump(data))
+    mission = tiny_mission_file(tmp_path)
     capsys.readouterr()
     assert main(["fly", str(mission), "--policy", str(bad), "--run-dir", str(tmp_path / "f")]) == 2
     err = capsys.readouterr().err.strip().splitlines()
